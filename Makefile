@@ -1,0 +1,48 @@
+# tdmpc-bench: `make bench` and `make test` set up whatever is missing, then do their job.
+#
+# VENV        the project venv (default .venv), built from python/requirements.txt
+# PYTHON      the interpreter that creates it (CPython 3.11; pyo3 links its libpython)
+# CARGO_TARGET_DIR is honoured as usual.
+
+VENV ?= .venv
+PYTHON ?= python3.11
+REQUIREMENTS := python/requirements.txt
+STAMP := $(VENV)/.requirements.sha256
+BIN := $(or $(CARGO_TARGET_DIR),target)/release/tdmpc-bench
+
+# The build finds libtorch and Python in the venv (resolved, so a symlinked venv keeps one path).
+export LIBTORCH = $(realpath $(VENV))/lib/python3.11/site-packages/torch
+export PYO3_PYTHON = $(realpath $(VENV))/bin/python
+export TDMPC_BENCH_VENV = $(realpath $(VENV))
+
+.PHONY: setup venv build bench test lint clean-venv
+
+setup: venv build
+
+# Idempotent: rebuilt only when requirements.txt changes (its hash is stamped in the venv).
+venv:
+	@want=$$(sha256sum $(REQUIREMENTS) | cut -d' ' -f1); \
+	if [ -f $(STAMP) ] && [ "$$(cat $(STAMP))" = "$$want" ]; then exit 0; fi; \
+	echo "setting up $(VENV) from $(REQUIREMENTS)"; \
+	$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), sys.version' || { echo "need CPython 3.11 as $(PYTHON)"; exit 1; }; \
+	[ -x $(VENV)/bin/python ] || $(PYTHON) -m venv $(VENV); \
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r $(REQUIREMENTS) && \
+	echo "$$want" > $(STAMP)
+
+build: venv
+	cargo build --release --workspace --bins
+
+bench: setup
+	$(BIN) env-check dmc:cartpole-swingup --seed 1
+	$(BIN) env-check mw:reach-v3 --seed 1
+	$(BIN) env-check gym:Pendulum-v1 --seed 1
+
+test: setup
+	cargo test --release --workspace --all-targets
+
+lint: venv
+	cargo fmt --all --check
+	cargo clippy --release --workspace --all-targets -- -D warnings
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,50 @@
+use std::path::PathBuf;
+
+/// Everything that can go wrong between a task id and a finished episode.
+#[derive(Debug, thiserror::Error)]
+pub enum GymError {
+    #[error("task id {id:?} is malformed: {why}. Task ids look like gym:Pendulum-v1, dmc:cartpole-swingup or mw:reach-v3")]
+    MalformedTaskId { id: String, why: String },
+
+    #[error("unknown task id {id:?}{}", near_matches(.near))]
+    UnknownTask { id: String, near: Vec<String> },
+
+    #[error("no Python environment found: {why}. Run `make setup` in the repository, or point --venv / TDMPC_BENCH_VENV at a venv built from python/requirements.txt")]
+    NoVenv { why: String },
+
+    #[error("the Python interpreter failed to start with venv {venv}: {why}")]
+    PythonInit { venv: PathBuf, why: String },
+
+    #[error("{context}: Python raised {message}\n{traceback}")]
+    Python { context: String, message: String, traceback: String },
+
+    #[error("{task} returned a non-finite {what} at step {step} of the episode")]
+    NonFinite { task: String, step: u64, what: &'static str },
+
+    #[error("{task}: action has {got} dimensions, the action space has {expected}")]
+    ActionShape { task: String, expected: usize, got: usize },
+
+    #[error("{task}: step called before reset, or after the episode ended (terminated or truncated)")]
+    NeedsReset { task: String },
+
+    #[error("{task}: unsupported space: {why}")]
+    UnsupportedSpace { task: String, why: String },
+
+    #[error("{0}")]
+    InvalidArgument(String),
+
+    #[error("workspace: {0}")]
+    Workspace(String),
+
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+}
+
+fn near_matches(near: &[String]) -> String {
+    match near {
+        [] => ". Run `tdmpc-bench envs` to list the task ids".to_string(),
+        _ => format!("; did you mean {}?", near.join(", ")),
+    }
+}
+
+pub type Result<T, E = GymError> = std::result::Result<T, E>;

@@ -1,0 +1,225 @@
+"""The one environment factory that the Rust agent and the SB3 baselines both use.
+
+Every task id names one family:
+  gym:<Gymnasium id>          e.g. gym:Pendulum-v1, gym:HalfCheetah-v5
+  dmc:<domain>-<task>         dm_control suite, e.g. dmc:cartpole-swingup ("cup" = ball_in_cup)
+  mw:<task>-v3                Meta-World v3 MT1, goal-observable, 500-step episodes
+
+Whatever the family, `make` returns a gymnasium.Env with the same conventions:
+  - observations are flat, C-contiguous float32 vectors;
+  - Box actions are rescaled to [-1, 1];
+  - time limits end episodes with truncated=True, true terminal states with terminated=True;
+  - reset(seed=s) determines the episode completely (dm_control and Meta-World ignore
+    Gymnasium's seed argument on their own; the wrappers here reseed them);
+  - info["success"] exists (as a bool) where the task defines success.
+Action repeat is not applied here: the Rust side owns it (crates/gym/src/action_repeat.rs).
+"""
+
+import os
+import sys
+
+# Headless rendering; must be set before MuJoCo's GL stack is imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+
+# Gymnasium's env checker warns about Meta-World's and dm_control's loose space bounds on
+# every step; errors still surface as exceptions.
+gym.logger.min_level = 40
+
+# dm_control domain names that the task ids spell differently (as the TD-MPC reference does).
+DMC_DOMAIN_ALIASES = {"cup": "ball_in_cup", "point-mass": "point_mass"}
+
+
+def _as_obs(x):
+    return np.ascontiguousarray(np.asarray(x, dtype=np.float32).reshape(-1))
+
+
+class DMControl(gym.Env):
+    """A dm_control suite task with Gymnasium semantics.
+
+    The state observation is every entry of the task's observation dict, in the dict's own
+    (OrderedDict) order, each flattened in C order, concatenated as float32.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, domain, task, seed=0):
+        from dm_control import suite
+
+        self._env = suite.load(domain, task, task_kwargs={"random": seed})
+        spec = self._env.action_spec()
+        self._act_low = spec.minimum.astype(np.float64)
+        self._act_high = spec.maximum.astype(np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=spec.shape, dtype=np.float32)
+        obs_dim = sum(int(np.prod(v.shape)) for v in self._env.observation_spec().values())
+        self.observation_space = gym.spaces.Box(
+            -np.inf, np.inf, shape=(obs_dim,), dtype=np.float32
+        )
+
+    @staticmethod
+    def _flatten(observation):
+        return _as_obs(np.concatenate([np.asarray(v).reshape(-1) for v in observation.values()]))
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            # The task draws its initial state from this RandomState.
+            self._env.task.random.seed(seed)
+        ts = self._env.reset()
+        return self._flatten(ts.observation), {}
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        scaled = self._act_low + (action + 1.0) * 0.5 * (self._act_high - self._act_low)
+        ts = self._env.step(scaled)
+        # dm_control ends every episode with last(); discount 0 marks a true terminal state.
+        terminated = bool(ts.last() and ts.discount == 0.0)
+        truncated = bool(ts.last() and not terminated)
+        return self._flatten(ts.observation), float(ts.reward or 0.0), terminated, truncated, {}
+
+
+class MetaWorldSeeded(gym.Wrapper):
+    """Meta-World v3 MT1 whose reset(seed) determines the episode.
+
+    Meta-World's own reset ignores the seed; its task choice (one of MT1's 50 goal
+    configurations) and initial state come from the env's np_random, so reseed that.
+    success is info["success"] of the current step (Meta-World's flag).
+    """
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.env.unwrapped.seed(seed)
+        obs, info = self.env.reset(options=options)
+        return _as_obs(obs), _success(info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
+        return _as_obs(obs), float(reward), bool(terminated), bool(truncated), _success(info)
+
+
+def _success(info):
+    return {"success": bool(info["success"] > 0.5)} if "success" in info else {}
+
+
+class FlatFloat32(gym.ObservationWrapper):
+    """Flatten any Box/Dict/Tuple observation into one float32 vector."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = gym.spaces.flatten_space(env.observation_space)
+        self.observation_space.dtype = np.dtype(np.float32)
+        self._source = env.observation_space
+
+    def observation(self, observation):
+        return _as_obs(gym.spaces.flatten(self._source, observation))
+
+
+def _dmc_catalogue():
+    from dm_control import suite
+
+    aliases = {v: k for k, v in DMC_DOMAIN_ALIASES.items()}
+    return {
+        f"dmc:{aliases.get(domain, domain)}-{task.replace('_', '-')}": (domain, task)
+        for domain, task in suite.ALL_TASKS
+    }
+
+
+def _mw_catalogue():
+    import metaworld
+
+    return {f"mw:{name}": name for name in metaworld.ALL_V3_ENVIRONMENTS}
+
+
+def _gym_catalogue():
+    return {
+        f"gym:{env_id}": env_id
+        for env_id in gym.envs.registry
+        if not env_id.startswith("Meta-World/")
+    }
+
+
+CATALOGUES = {"gym": _gym_catalogue, "dmc": _dmc_catalogue, "mw": _mw_catalogue}
+
+
+def task_ids(family):
+    """All task ids of one family (gym, dmc, mw) that this factory can make, sorted."""
+    if family not in CATALOGUES:
+        raise ValueError(f"unknown task family {family!r}; known: {sorted(CATALOGUES)}")
+    return sorted(CATALOGUES[family]())
+
+
+def make(task_id, seed=0):
+    """Make the environment named by task_id (see the module doc), seeded with seed."""
+    family, _, name = task_id.partition(":")
+    catalogue = CATALOGUES.get(family)
+    if catalogue is None or not name:
+        raise ValueError(f"task id {task_id!r} must look like gym:<id>, dmc:<domain>-<task> or mw:<task>-v3")
+    entries = catalogue()
+    if task_id not in entries:
+        raise KeyError(f"unknown task id {task_id!r}")
+    if family == "dmc":
+        domain, task = entries[task_id]
+        return DMControl(domain, task, seed=seed)
+    if family == "mw":
+        env = gym.make("Meta-World/MT1", env_name=entries[task_id], seed=seed, disable_env_checker=True)
+        return MetaWorldSeeded(env)
+    env = gym.make(entries[task_id])
+    if not isinstance(env.observation_space, gym.spaces.Box) or env.observation_space.dtype != np.float32 \
+            or len(env.observation_space.shape) != 1:
+        env = FlatFloat32(env)
+    space = env.action_space
+    if isinstance(space, gym.spaces.Box) and np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high)):
+        if not (np.all(space.low == -1.0) and np.all(space.high == 1.0)):
+            env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+    return env
+
+
+class Bridge:
+    """What the Rust side holds: one env, with plain return values that cross pyo3 cheaply.
+
+    reset -> (obs float32[obs_dim], success or None)
+    step  -> (obs, reward, terminated, truncated, success or None)
+    """
+
+    def __init__(self, task_id, seed):
+        self.env = make(task_id, seed=seed)
+        self.env.action_space.seed(seed)
+
+    def spaces(self):
+        return _describe(self.env.observation_space), _describe(self.env.action_space)
+
+    def reset(self, seed):
+        obs, info = self.env.reset(seed=seed)
+        return _as_obs(obs), _flag(info)
+
+    def step(self, action):
+        space = self.env.action_space
+        if isinstance(space, gym.spaces.Discrete):
+            action = int(action[0])
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return _as_obs(obs), float(reward), bool(terminated), bool(truncated), _flag(info)
+
+
+def _flag(info):
+    success = info.get("success")
+    return None if success is None else bool(success)
+
+
+def _describe(space):
+    if isinstance(space, gym.spaces.Discrete):
+        return ("discrete", [int(space.n)], [], [])
+    if isinstance(space, gym.spaces.Box):
+        return (
+            "box",
+            [int(d) for d in space.shape],
+            [float(x) for x in np.asarray(space.low, dtype=np.float64).reshape(-1)],
+            [float(x) for x in np.asarray(space.high, dtype=np.float64).reshape(-1)],
+        )
+    raise TypeError(f"unsupported space {space!r}: only Box and Discrete are bridged")
+
+
+if __name__ == "__main__":
+    for fam in sys.argv[1:] or CATALOGUES:
+        print("\n".join(task_ids(fam)))

@@ -1,0 +1,143 @@
+//! tdmpc-bench: the command line. Each subcommand is a thin layer over the library crates.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use gym::{Env, Family, Space, TaskId};
+
+#[derive(Parser, Debug)]
+#[command(name = "tdmpc-bench", version, about = "TD-MPC and SAC benchmarks on Gymnasium, DMControl and Meta-World")]
+struct Cli {
+    /// The project venv (default: $TDMPC_BENCH_VENV, else the .venv above this executable,
+    /// else the .venv of the source tree it was built from).
+    #[arg(long, global = true, value_name = "DIR")]
+    venv: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// List the task ids that can be made, with observation and action dimensions.
+    Envs {
+        /// Only this family: gym, dmc or mw.
+        #[arg(long)]
+        family: Option<String>,
+    },
+    /// Run one random-action episode of TASK and report shapes, length, return and speed.
+    EnvCheck {
+        /// A task id: gym:<Gymnasium id>, dmc:<domain>-<task> or mw:<task>-v3.
+        task: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Action repeat (default: the TD-MPC reference's for the task).
+        #[arg(long)]
+        action_repeat: Option<usize>,
+    },
+}
+
+fn main() -> std::process::ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Envs { family } => {
+            let families = match family {
+                None => Family::ALL.to_vec(),
+                Some(f) => vec![parse_family(&f)?],
+            };
+            gym::python::init(cli.venv.as_deref())?;
+            envs(&families)
+        }
+        Command::EnvCheck { task, seed, action_repeat } => {
+            let task: TaskId = task.parse()?;
+            gym::python::init(cli.venv.as_deref())?;
+            env_check(&task, seed, action_repeat)
+        }
+    }
+}
+
+fn parse_family(name: &str) -> Result<Family> {
+    Family::ALL
+        .into_iter()
+        .find(|f| f.prefix() == name)
+        .with_context(|| format!("unknown family {name:?}: use gym, dmc or mw"))
+}
+
+fn dims(space: &Space) -> String {
+    match space {
+        Space::Box { shape, .. } => shape.iter().map(usize::to_string).collect::<Vec<_>>().join("x"),
+        Space::Discrete { n } => format!("discrete({n})"),
+    }
+}
+
+fn envs(families: &[Family]) -> Result<()> {
+    println!("task\tobs_dim\taction_dim\taction_repeat");
+    for &family in families {
+        for id in gym::python::task_ids(family)? {
+            let task: TaskId = id.parse()?;
+            match gym::PyEnv::make(&task, 0) {
+                Ok(env) => println!(
+                    "{id}\t{}\t{}\t{}",
+                    dims(env.observation_space()),
+                    dims(env.action_space()),
+                    task.default_action_repeat()
+                ),
+                // Some registered Gymnasium ids need packages the suite does not ship (Box2D, Atari).
+                Err(e) => eprintln!("{id}\tunavailable: {}", e.to_string().lines().next().unwrap_or_default()),
+            }
+        }
+    }
+    Ok(())
+}
+
+fn env_check(task: &TaskId, seed: u64, action_repeat: Option<usize>) -> Result<()> {
+    let mut env = gym::make(task, seed, action_repeat)?;
+    let (obs, _) = env.reset(seed)?;
+    let action_dim = env.action_space().flat_dim();
+    // Uniform actions from a seeded SplitMix-style stream: no RNG dependency for a demo.
+    let mut state = seed ^ 0x5DEE_CE66_D1CE_4E5B;
+    let mut uniform = move || {
+        state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        (state >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let (mut length, mut total, mut success) = (0u64, 0.0f64, None);
+    let start = Instant::now();
+    loop {
+        let unit: Vec<f32> = (0..action_dim).map(|_| uniform()).collect();
+        let step = env.step(&env.action_space().sample_from_unit(&unit))?;
+        length += 1;
+        total += step.reward;
+        success = step.info.success.or(success);
+        if step.done() {
+            if step.terminated {
+                println!("episode terminated");
+            }
+            break;
+        }
+        if length > 10_000_000 {
+            bail!("{task}: no episode end after {length} steps");
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    println!("task:           {task}");
+    println!("observation:    {} (first: {:?})", env.observation_space(), &obs[..obs.len().min(6)]);
+    println!("action:         {}", env.action_space());
+    println!("action repeat:  {}", env.repeat());
+    println!("episode length: {length} agent steps ({} env steps at most)", length * env.repeat() as u64);
+    println!("return:         {total:.3}");
+    if let Some(success) = success {
+        println!("success:        {success}");
+    }
+    println!("speed:          {:.0} agent steps/s", length as f64 / secs);
+    Ok(())
+}
