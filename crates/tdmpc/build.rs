@@ -1,1 +1,3 @@
-fn main() { linkage::embed_rpaths(); }
+fn main() {
+    linkage::embed_rpaths();
+}

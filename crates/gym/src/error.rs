@@ -3,13 +3,17 @@ use std::path::PathBuf;
 /// Everything that can go wrong between a task id and a finished episode.
 #[derive(Debug, thiserror::Error)]
 pub enum GymError {
-    #[error("task id {id:?} is malformed: {why}. Task ids look like gym:Pendulum-v1, dmc:cartpole-swingup or mw:reach-v3")]
+    #[error(
+        "task id {id:?} is malformed: {why}. Task ids look like gym:Pendulum-v1, dmc:cartpole-swingup or mw:reach-v3"
+    )]
     MalformedTaskId { id: String, why: String },
 
     #[error("unknown task id {id:?}{}", near_matches(.near))]
     UnknownTask { id: String, near: Vec<String> },
 
-    #[error("no Python environment found: {why}. Run `make setup` in the repository, or point --venv / TDMPC_BENCH_VENV at a venv built from python/requirements.txt")]
+    #[error(
+        "no Python environment found: {why}. Run `make setup` in the repository, or point --venv / TDMPC_BENCH_VENV at a venv built from python/requirements.txt"
+    )]
     NoVenv { why: String },
 
     #[error("the Python interpreter failed to start with venv {venv}: {why}")]

@@ -33,7 +33,10 @@ impl PyEnv {
                 bridge.call_method0("spaces").and_then(|s| s.extract()).map_err(|e| to_error(py, e, &context))?;
             let observation_space = to_space(&id, obs)?;
             if !matches!(observation_space, Space::Box { ref shape, .. } if shape.len() == 1) {
-                return Err(GymError::UnsupportedSpace { task: id.clone(), why: format!("observations must be flat boxes, got {observation_space}") });
+                return Err(GymError::UnsupportedSpace {
+                    task: id.clone(),
+                    why: format!("observations must be flat boxes, got {observation_space}"),
+                });
             }
             Ok(PyEnv { action_space: to_space(&id, act)?, observation_space, bridge: bridge.unbind(), id, step: None })
         })
@@ -87,7 +90,8 @@ impl Env for PyEnv {
         let step = self.step.ok_or_else(|| GymError::NeedsReset { task: self.id.clone() })? + 1;
         let (obs, reward, terminated, truncated, success) = Python::attach(|py| {
             let out = self.bridge.bind(py).call_method1("step", (action.to_vec(),))?;
-            let (obs, reward, terminated, truncated, success): (Bound<'_, PyAny>, f64, bool, bool, Option<bool>) = out.extract()?;
+            let (obs, reward, terminated, truncated, success): (Bound<'_, PyAny>, f64, bool, bool, Option<bool>) =
+                out.extract()?;
             Ok((obs_vec(py, &obs)?, reward, terminated, truncated, success))
         })
         .map_err(|e| Python::attach(|py| to_error(py, e, &format!("{}: step {step}", self.id))))?;

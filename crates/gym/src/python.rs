@@ -36,14 +36,16 @@ static STARTED: OnceLock<std::result::Result<PathBuf, String>> = OnceLock::new()
 /// of the first; asking for a different one then is an error.
 pub fn init(venv: Option<&Path>) -> Result<PathBuf> {
     let started = STARTED.get_or_init(|| start(venv).map_err(|e| e.to_string()));
-    let chosen = started.clone().map_err(|why| GymError::PythonInit { venv: venv.map(Path::to_path_buf).unwrap_or_default(), why })?;
-    if let Some(asked) = venv {
-        if asked.canonicalize().ok().as_deref() != Some(chosen.as_path()) {
-            return Err(GymError::PythonInit {
-                venv: asked.to_path_buf(),
-                why: format!("the interpreter already runs in {}", chosen.display()),
-            });
-        }
+    let chosen = started
+        .clone()
+        .map_err(|why| GymError::PythonInit { venv: venv.map(Path::to_path_buf).unwrap_or_default(), why })?;
+    if let Some(asked) = venv
+        && asked.canonicalize().ok().as_deref() != Some(chosen.as_path())
+    {
+        return Err(GymError::PythonInit {
+            venv: asked.to_path_buf(),
+            why: format!("the interpreter already runs in {}", chosen.display()),
+        });
     }
     Ok(chosen)
 }
@@ -61,18 +63,23 @@ pub fn resolve_venv(explicit: Option<&Path>) -> Result<PathBuf> {
     let exe = std::env::current_exe().ok();
     let from_exe = exe.iter().flat_map(|e| e.ancestors().skip(1)).map(|d| d.join(".venv"));
     let source_tree = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv");
-    from_exe.chain(std::iter::once(source_tree)).find(|d| is_venv(d)).map(|d| d.canonicalize().unwrap_or(d)).ok_or_else(|| {
-        GymError::NoVenv {
-            why: format!("no .venv above {} nor in the source tree, and {VENV_VAR} is not set", exe.unwrap_or_default().display()),
-        }
-    })
+    from_exe.chain(std::iter::once(source_tree)).find(|d| is_venv(d)).map(|d| d.canonicalize().unwrap_or(d)).ok_or_else(
+        || GymError::NoVenv {
+            why: format!(
+                "no .venv above {} nor in the source tree, and {VENV_VAR} is not set",
+                exe.unwrap_or_default().display()
+            ),
+        },
+    )
 }
 
 fn checked(dir: &Path, ok: bool, source: &str) -> Result<PathBuf> {
     if ok {
         Ok(dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf()))
     } else {
-        Err(GymError::NoVenv { why: format!("{source} names {}, which has no bin/python and pyvenv.cfg", dir.display()) })
+        Err(GymError::NoVenv {
+            why: format!("{source} names {}, which has no bin/python and pyvenv.cfg", dir.display()),
+        })
     }
 }
 
@@ -98,7 +105,8 @@ fn start(explicit: Option<&Path>) -> Result<PathBuf> {
             } else {
                 status
             };
-            let status = if ffi::PyStatus_Exception(status) == 0 { ffi::Py_InitializeFromConfig(&config) } else { status };
+            let status =
+                if ffi::PyStatus_Exception(status) == 0 { ffi::Py_InitializeFromConfig(&config) } else { status };
             ffi::PyConfig_Clear(&mut config);
             if ffi::PyStatus_Exception(status) != 0 {
                 let msg = if status.err_msg.is_null() {
@@ -112,7 +120,10 @@ fn start(explicit: Option<&Path>) -> Result<PathBuf> {
         }
     }
     Python::attach(|py| -> Result<()> {
-        let prefix: String = py.import("sys").and_then(|s| s.getattr("prefix")?.extract()).map_err(|e| to_error(py, e, "reading sys.prefix"))?;
+        let prefix: String = py
+            .import("sys")
+            .and_then(|s| s.getattr("prefix")?.extract())
+            .map_err(|e| to_error(py, e, "reading sys.prefix"))?;
         if Path::new(&prefix).canonicalize().ok().as_deref() != Some(venv.as_path()) {
             return Err(fail(format!("sys.prefix is {prefix}, not the venv (is it built for this Python?)")));
         }
@@ -163,11 +174,12 @@ pub fn module<'py>(py: Python<'py>, name: &str) -> Result<Bound<'py, PyModule>> 
 
 /// A Python exception as our error, with its traceback text.
 pub fn to_error(py: Python<'_>, err: PyErr, context: &str) -> GymError {
-    let traceback = err
-        .traceback(py)
-        .and_then(|tb| tb.format().ok())
-        .unwrap_or_default();
-    GymError::Python { context: context.to_string(), message: err.value(py).repr().map(|r| r.to_string()).unwrap_or_else(|_| err.to_string()), traceback }
+    let traceback = err.traceback(py).and_then(|tb| tb.format().ok()).unwrap_or_default();
+    GymError::Python {
+        context: context.to_string(),
+        message: err.value(py).repr().map(|r| r.to_string()).unwrap_or_else(|_| err.to_string()),
+        traceback,
+    }
 }
 
 /// The task ids of one family that the environment factory can make.

@@ -71,8 +71,8 @@ pub fn near_matches(id: &str, known: &[String]) -> Vec<String> {
     let needle = id.to_lowercase();
     let mut scored: Vec<(f64, &String)> = known
         .iter()
-        .map(|k| (strsim::jaro_winkler(&needle, &k.to_lowercase()), k))
-        .filter(|(score, _)| *score > 0.8)
+        .map(|k| (strsim::normalized_damerau_levenshtein(&needle, &k.to_lowercase()), k))
+        .filter(|(score, _)| *score > 0.6)
         .collect();
     scored.sort_by(|a, b| b.0.total_cmp(&a.0));
     scored.into_iter().take(3).map(|(_, k)| k.clone()).collect()

@@ -25,7 +25,11 @@ impl LineWalk {
             limit,
             position: 0.0,
             steps: None,
-            observation_space: Space::Box { shape: vec![2], low: vec![f32::NEG_INFINITY; 2], high: vec![f32::INFINITY; 2] },
+            observation_space: Space::Box {
+                shape: vec![2],
+                low: vec![f32::NEG_INFINITY; 2],
+                high: vec![f32::INFINITY; 2],
+            },
             action_space: Space::Box { shape: vec![1], low: vec![-1.0], high: vec![1.0] },
         }
     }
@@ -73,5 +77,26 @@ impl Env for LineWalk {
         check_finite(self.id(), steps, &obs, reward)?;
         self.steps = (!(terminated || truncated)).then_some(steps);
         Ok(Step { obs, reward, terminated, truncated, info: Info::default() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn line_walk_terminates_outside_the_bound_and_truncates_at_the_limit() {
+        let mut env = LineWalk::new(0.0, 0.25, 100);
+        env.reset(0).unwrap();
+        let ends: Vec<Step> = (0..10).map_while(|_| env.step(&[1.0]).ok()).collect();
+        let last = ends.last().unwrap();
+        assert!(last.terminated && !last.truncated);
+        assert!(env.step(&[1.0]).is_err(), "stepping a finished episode needs a reset");
+
+        let mut env = LineWalk::new(0.0, 10.0, 3);
+        env.reset(0).unwrap();
+        let steps: Vec<Step> = (0..3).map(|_| env.step(&[0.0]).unwrap()).collect();
+        assert!(steps[2].truncated && !steps[2].terminated && !steps[1].done());
+        assert_ne!(env.reset(1).unwrap().0, env.reset(2).unwrap().0);
     }
 }

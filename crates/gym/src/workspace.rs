@@ -40,13 +40,17 @@ impl Workspace {
     pub fn set(&mut self, name: &str, t: usize, value: &Tensor) -> Result<()> {
         let size = value.size();
         if size.first().copied() != Some(self.n_envs as i64) {
-            return Err(GymError::Workspace(format!("{name}: a step value must be [n_envs={}, ...], got {size:?}", self.n_envs)));
+            return Err(GymError::Workspace(format!(
+                "{name}: a step value must be [n_envs={}, ...], got {size:?}",
+                self.n_envs
+            )));
         }
         self.check_time(name, t)?;
         let (time, kind) = (self.time as i64, value.kind());
-        let var = self.vars.entry(name.to_string()).or_insert_with(|| {
-            Tensor::zeros([&[time][..], &size[..]].concat(), (kind, value.device()))
-        });
+        let var = self
+            .vars
+            .entry(name.to_string())
+            .or_insert_with(|| Tensor::zeros([&[time][..], &size[..]].concat(), (kind, value.device())));
         if var.size()[1..] != size[..] || var.kind() != kind {
             return Err(GymError::Workspace(format!(
                 "{name}: step values are {:?} {:?}, got {size:?} {kind:?}",
@@ -67,7 +71,10 @@ impl Workspace {
     /// Variable `name` over all time: [time, n_envs, ...].
     pub fn all(&self, name: &str) -> Result<&Tensor> {
         self.vars.get(name).ok_or_else(|| {
-            GymError::Workspace(format!("no variable {name:?}; the workspace holds {:?}", self.vars.keys().collect::<Vec<_>>()))
+            GymError::Workspace(format!(
+                "no variable {name:?}; the workspace holds {:?}",
+                self.vars.keys().collect::<Vec<_>>()
+            ))
         })
     }
 
@@ -110,7 +117,11 @@ pub struct EnvAgent<E> {
 impl<E: Env> EnvAgent<E> {
     pub fn new(envs: Vec<E>, seeds: Vec<u64>) -> Result<Self> {
         if envs.len() != seeds.len() || envs.is_empty() {
-            return Err(GymError::Workspace(format!("EnvAgent needs one seed per env, got {} envs and {} seeds", envs.len(), seeds.len())));
+            return Err(GymError::Workspace(format!(
+                "EnvAgent needs one seed per env, got {} envs and {} seeds",
+                envs.len(),
+                seeds.len()
+            )));
         }
         let n = envs.len();
         Ok(EnvAgent { envs, seeds, last_obs: vec![Vec::new(); n], done: vec![false; n] })
@@ -151,5 +162,59 @@ impl<E: Env> Agent for EnvAgent<E> {
         ws.set("env/truncated", t, &Tensor::from_slice(&truncated))?;
         ws.set("env/done", t, &Tensor::from_slice(&self.done))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::toy::LineWalk;
+
+    /// Writes action = +1 for env 0, -1 for env 1, 0 for env 2, at every step.
+    struct FixedPolicy;
+
+    impl Agent for FixedPolicy {
+        fn forward(&mut self, ws: &mut Workspace, t: usize) -> Result<()> {
+            ws.set("action", t, &Tensor::from_slice(&[1.0f32, -1.0, 0.0]).reshape([3, 1]))
+        }
+    }
+
+    #[test]
+    fn rollout_indexes_time_then_env() {
+        let envs = vec![LineWalk::new(0.0, 10.0, 4); 3];
+        let mut env_agent = EnvAgent::new(envs, vec![1, 2, 3]).unwrap();
+        let mut ws = Workspace::new(6, 3);
+        rollout(&mut ws, &mut [&mut env_agent, &mut FixedPolicy], 0..6).unwrap();
+        assert_eq!(ws.all("env/obs").unwrap().size(), vec![6, 3, 2]);
+        assert_eq!(ws.all("action").unwrap().size(), vec![6, 3, 1]);
+
+        // Env i stepped by hand must match column i, row t.
+        for (i, a) in [1.0f32, -1.0, 0.0].into_iter().enumerate() {
+            let mut env = LineWalk::new(0.0, 10.0, 4);
+            let mut expected = vec![env.reset(i as u64 + 1).unwrap().0];
+            for _ in 0..4 {
+                expected.push(env.step(&[a]).unwrap().obs);
+            }
+            for t in 0..6 {
+                let row = Vec::<f32>::try_from(ws.get("env/obs", t).unwrap().get(i as i64)).unwrap();
+                assert_eq!(row, expected[t.min(4)], "env {i} at t {t}");
+            }
+        }
+        let done = Vec::<bool>::try_from(ws.all("env/done").unwrap().select(1, 0)).unwrap();
+        assert_eq!(done, vec![false, false, false, false, true, true], "truncated at t = 4, then stays done");
+        let truncated = Vec::<bool>::try_from(ws.all("env/truncated").unwrap().select(1, 0)).unwrap();
+        assert_eq!(truncated, vec![false, false, false, false, true, false], "the end is reported once");
+        assert!(env_agent.all_done());
+    }
+
+    #[test]
+    fn bad_writes_and_reads_are_errors() {
+        let mut ws = Workspace::new(2, 3);
+        assert!(ws.set("x", 0, &Tensor::zeros([2], (Kind::Float, tch::Device::Cpu))).is_err(), "wrong env count");
+        assert!(ws.set("x", 2, &Tensor::zeros([3], (Kind::Float, tch::Device::Cpu))).is_err(), "past the end");
+        ws.set("x", 0, &Tensor::zeros([3], (Kind::Float, tch::Device::Cpu))).unwrap();
+        assert!(ws.set("x", 1, &Tensor::zeros([3, 2], (Kind::Float, tch::Device::Cpu))).is_err(), "shape changed");
+        assert!(ws.get("y", 0).is_err());
+        assert!(EnvAgent::new(vec![LineWalk::new(0.0, 1.0, 2)], vec![]).is_err());
     }
 }

@@ -1,0 +1,73 @@
+//! End-to-end tests of the tdmpc-bench binary.
+
+#![allow(clippy::unwrap_used)] // test helpers: a failure here is a test failure
+
+use std::process::{Command, Output};
+
+fn tdmpc_bench(args: &[&str]) -> Output {
+    // From another directory, with no venv on PATH: the binary must find everything itself.
+    Command::new(env!("CARGO_BIN_EXE_tdmpc-bench"))
+        .args(args)
+        .current_dir(std::env::temp_dir())
+        .env_remove("LD_LIBRARY_PATH")
+        .env_remove("VIRTUAL_ENV")
+        .output()
+        .unwrap()
+}
+
+fn stdout(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn env_check_runs_the_three_example_ids() {
+    for (id, length, obs) in [
+        ("dmc:cartpole-swingup", "125", "Box[5]"),
+        ("mw:reach-v3", "500", "Box[39]"),
+        ("gym:Pendulum-v1", "200", "Box[3]"),
+    ] {
+        let out = tdmpc_bench(&["env-check", id, "--seed", "1"]);
+        let text = stdout(&out);
+        assert!(out.status.success(), "{id}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(text.contains(&format!("episode length: {length} agent steps")), "{id}: {text}");
+        assert!(text.contains(&format!("observation:    {obs}")), "{id}: {text}");
+        assert!(text.contains("agent steps/s"), "{id}: {text}");
+    }
+}
+
+#[test]
+fn env_check_is_deterministic_per_seed() {
+    let ret = |seed: &str| {
+        let text = stdout(&tdmpc_bench(&["env-check", "dmc:cup-catch", "--seed", seed]));
+        text.lines().find(|l| l.starts_with("observation:")).unwrap_or_default().to_string()
+    };
+    assert_eq!(ret("4"), ret("4"));
+    assert_ne!(ret("4"), ret("5"));
+}
+
+#[test]
+fn envs_lists_tasks_with_dimensions() {
+    let out = tdmpc_bench(&["envs", "--family", "dmc"]);
+    assert!(out.status.success());
+    let text = stdout(&out);
+    assert!(text.lines().any(|l| l == "dmc:cartpole-swingup\t5\t1\t8"), "{text}");
+    assert!(text.lines().any(|l| l == "dmc:walker-walk\t24\t6\t2"), "{text}");
+    assert!(text.lines().count() > 40, "every dm_control suite task");
+}
+
+#[test]
+fn bad_input_fails_with_a_helpful_message_and_no_panic() {
+    for (args, expected) in [
+        (vec!["env-check", "dmc:cartpole-swingp"], "did you mean dmc:cartpole-swingup"),
+        (vec!["env-check", "cartpole"], "no family prefix"),
+        (vec!["env-check", "gym:Pendulum-v1", "--action-repeat", "0"], "action repeat must be at least 1"),
+        (vec!["envs", "--family", "atari"], "use gym, dmc or mw"),
+        (vec!["env-check", "gym:Pendulum-v1", "--venv", "/nonexistent"], "no bin/python"),
+    ] {
+        let out = tdmpc_bench(&args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {stderr}");
+        assert!(stderr.contains(expected), "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+}
