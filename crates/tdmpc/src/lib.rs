@@ -1,1 +1,23 @@
-//! The TD-MPC agent (Hansen, Wang, Su 2022). Built in the TD-MPC issue.
+//! The TD-MPC agent (Hansen, Wang, Su 2022), as the reference implementation runs it:
+//! TOLD ([`model`]), the MPPI planner ([`planner`]), prioritised sequence replay
+//! ([`replay`]), the update ([`agent`]) and the hyperparameters ([`config`]).
+//! tch only: no Python, so every piece is testable in milliseconds.
+
+pub mod agent;
+pub mod config;
+pub mod model;
+pub mod planner;
+pub mod replay;
+
+pub use agent::{TdMpc, UpdateStats};
+pub use config::{Config, Linear};
+pub use planner::{Plan, PlanParams, PlanState, WorldModel};
+pub use replay::{Batch, Episode, Replay};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TdmpcError {
+    #[error("config: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+}

@@ -1,0 +1,305 @@
+//! The TD-MPC agent: TOLD, its EMA target, the policy, two Adam optimisers, and the update
+//! of the paper (shared/reference/TDMPC.md, "Update").
+
+use tch::nn::{self, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+use crate::model::{Policy, Told, mse_rows};
+use crate::planner::{self, Learned, Plan, PlanParams, PlanState};
+use crate::replay::Replay;
+use crate::{Config, TdmpcError};
+
+/// The losses and gradient norm of one update, for train.csv.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct UpdateStats {
+    pub consistency: f64,
+    pub reward: f64,
+    pub value: f64,
+    pub pi: f64,
+    pub grad_norm: f64,
+}
+
+#[derive(Debug)]
+pub struct TdMpc {
+    pub cfg: Config,
+    device: Device,
+    model_vs: nn::VarStore,
+    model: Told,
+    target_vs: nn::VarStore,
+    target: Told,
+    pi_vs: nn::VarStore,
+    policy: Policy,
+    model_opt: nn::Optimizer,
+    pi_opt: nn::Optimizer,
+    updates: usize,
+}
+
+impl TdMpc {
+    pub fn new(obs_dim: usize, action_dim: usize, cfg: Config, device: Device) -> Result<Self, TdmpcError> {
+        cfg.validate()?;
+        let (obs_dim, action_dim) = (obs_dim as i64, action_dim as i64);
+        let model_vs = nn::VarStore::new(device);
+        let model = Told::new(&model_vs.root(), obs_dim, action_dim, &cfg);
+        let mut target_vs = nn::VarStore::new(device);
+        let target = Told::new(&target_vs.root(), obs_dim, action_dim, &cfg);
+        target_vs.copy(&model_vs)?;
+        target_vs.freeze();
+        let pi_vs = nn::VarStore::new(device);
+        let policy = Policy::new(&pi_vs.root(), action_dim, &cfg);
+        let model_opt = nn::Adam::default().build(&model_vs, cfg.lr)?;
+        let pi_opt = nn::Adam::default().build(&pi_vs, cfg.lr)?;
+        Ok(TdMpc { cfg, device, model_vs, model, target_vs, target, pi_vs, policy, model_opt, pi_opt, updates: 0 })
+    }
+
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    pub fn model(&self) -> &Told {
+        &self.model
+    }
+
+    pub fn policy(&self) -> &Policy {
+        &self.policy
+    }
+
+    /// Plan actions for a batch of observations [E, obs] at training step `step`
+    /// (agent steps); `explore` adds the planner's exploration noise.
+    pub fn act(&self, obs: &Tensor, state: &mut PlanState, step: usize, explore: bool) -> Plan {
+        let _guard = tch::no_grad_guard();
+        let z = self.model.encode(&obs.to_device(self.device));
+        let params = PlanParams::at_step(&self.cfg, step, explore);
+        let learned = Learned { model: &self.model, policy: &self.policy, min_std: self.cfg.min_std };
+        planner::plan(&learned, &self.cfg, &z, state, params)
+    }
+
+    /// One gradient update of the model and the policy from a batch of replayed sequences.
+    pub fn update(&mut self, replay: &mut Replay) -> UpdateStats {
+        let cfg = &self.cfg;
+        let batch = replay.sample(cfg.batch_size);
+        let to = |t: &Tensor| t.to_device(self.device);
+        let (obs, action, reward, terminal) = (to(&batch.obs), to(&batch.action), to(&batch.reward), to(&batch.terminal));
+        let horizon = cfg.horizon as i64;
+
+        let mut z = self.model.encode(&obs.get(0));
+        let mut zs = vec![z.detach()];
+        let zeros = || Tensor::zeros([cfg.batch_size as i64, 1], (Kind::Float, self.device));
+        let (mut consistency, mut reward_loss, mut value_loss, mut priority) = (zeros(), zeros(), zeros(), zeros());
+        for t in 0..horizon {
+            let a = action.get(t);
+            let (q1, q2) = self.model.q(&z, &a);
+            let (next_z, reward_hat) = self.model.next(&z, &a);
+            let (target_z, td_target) = tch::no_grad(|| {
+                let next_obs = obs.get(t + 1);
+                let online_next = self.model.encode(&next_obs);
+                let next_q = self.target.min_q(&online_next, &self.policy.act(&online_next, cfg.min_std));
+                // No bootstrap through a true terminal state; truncations bootstrap.
+                let bootstrap = (1.0 - terminal.get(t)) * cfg.discount;
+                (self.target.encode(&next_obs), reward.get(t) + bootstrap * next_q)
+            });
+            z = next_z;
+            zs.push(z.detach());
+            let rho = cfg.rho.powi(t as i32);
+            consistency = consistency + mse_rows(&z, &target_z) * rho;
+            reward_loss = reward_loss + (reward_hat - reward.get(t)).square() * rho;
+            value_loss = value_loss + ((&q1 - &td_target).square() + (&q2 - &td_target).square()) * rho;
+            priority = priority + ((&q1 - &td_target).abs() + (&q2 - &td_target).abs()) * rho;
+        }
+        let total = consistency.clamp_max(1e4) * cfg.consistency_coef
+            + reward_loss.clamp_max(1e4) * cfg.reward_coef
+            + value_loss.clamp_max(1e4) * cfg.value_coef;
+        let weighted = (total.squeeze_dim(1) * to(&batch.weights)).mean(Kind::Float);
+        self.model_opt.zero_grad();
+        // The reference scales this gradient by 1/H with a hook; scaling the loss is the same.
+        (&weighted / horizon as f64).backward();
+        let grad_norm = clip_grad_norm(&self.model_vs.trainable_variables(), cfg.grad_clip_norm);
+        self.model_opt.step();
+        replay.update_priorities(&batch.idxs, &priority.clamp_max(1e4).detach().to_device(Device::Cpu));
+
+        let pi = self.update_pi(&zs);
+        self.updates += 1;
+        if self.updates % self.cfg.update_freq == 0 {
+            self.ema_target();
+        }
+        UpdateStats {
+            consistency: consistency.mean(Kind::Float).double_value(&[]),
+            reward: reward_loss.mean(Kind::Float).double_value(&[]),
+            value: value_loss.mean(Kind::Float).double_value(&[]),
+            pi,
+            grad_norm,
+        }
+    }
+
+    /// Policy loss: sum_t rho^t mean(-min Q(z_t, pi(z_t))) over the detached latents. Only
+    /// pi's optimiser steps, so Q's parameters do not move (their stray gradients are zeroed
+    /// before the next model update).
+    fn update_pi(&mut self, zs: &[Tensor]) -> f64 {
+        let cfg = &self.cfg;
+        let mut loss = Tensor::zeros([], (Kind::Float, self.device));
+        for (t, z) in zs.iter().enumerate() {
+            let q = self.model.min_q(z, &self.policy.act(z, cfg.min_std));
+            loss = loss - q.mean(Kind::Float) * cfg.rho.powi(t as i32);
+        }
+        self.pi_opt.zero_grad();
+        loss.backward();
+        clip_grad_norm(&self.pi_vs.trainable_variables(), cfg.grad_clip_norm);
+        self.pi_opt.step();
+        loss.double_value(&[])
+    }
+
+    /// target <- (1 - tau) target + tau online, every parameter.
+    fn ema_target(&mut self) {
+        let tau = self.cfg.tau;
+        let online = self.model_vs.variables();
+        tch::no_grad(|| {
+            for (name, mut target) in self.target_vs.variables() {
+                if let Some(source) = online.get(&name) {
+                    target.copy_(&(&target * (1.0 - tau) + source * tau));
+                }
+            }
+        });
+    }
+
+    pub fn updates(&self) -> usize {
+        self.updates
+    }
+
+    /// The variable stores and optimisers, for checkpoints.
+    pub fn stores(&self) -> [(&'static str, &nn::VarStore); 3] {
+        [("model", &self.model_vs), ("target", &self.target_vs), ("pi", &self.pi_vs)]
+    }
+
+    pub fn stores_mut(&mut self) -> [(&'static str, &mut nn::VarStore); 3] {
+        [("model", &mut self.model_vs), ("target", &mut self.target_vs), ("pi", &mut self.pi_vs)]
+    }
+
+    pub fn set_updates(&mut self, updates: usize) {
+        self.updates = updates;
+    }
+}
+
+/// Scale the gradients of `vars` so that their joint L2 norm is at most `max`; return the
+/// norm before clipping (torch's clip_grad_norm_).
+pub fn clip_grad_norm(vars: &[Tensor], max: f64) -> f64 {
+    tch::no_grad(|| {
+        let grads: Vec<Tensor> = vars.iter().map(Tensor::grad).filter(Tensor::defined).collect();
+        let norm = grads.iter().map(|g| g.square().sum(Kind::Float).double_value(&[])).sum::<f64>().sqrt();
+        let coef = max / (norm + 1e-6);
+        if coef < 1.0 {
+            for mut g in grads {
+                let _ = g.g_mul_scalar_(coef);
+            }
+        }
+        norm
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::Episode;
+
+    fn small() -> Config {
+        Config { enc_dim: 32, mlp_dim: 32, latent_dim: 8, batch_size: 16, num_samples: 32, num_elites: 4, ..Config::default() }
+    }
+
+    fn snapshot(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(k, v)| (k, v.copy())).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        vars
+    }
+
+    #[test]
+    fn the_reference_initialisation_is_applied() {
+        tch::manual_seed(0);
+        let agent = TdMpc::new(5, 2, Config::default(), Device::Cpu).unwrap();
+        let z = Tensor::randn([7, 50], (Kind::Float, Device::Cpu));
+        let a = Tensor::rand([7, 2], (Kind::Float, Device::Cpu));
+        let (_, reward) = agent.model.next(&z, &a);
+        let (q1, q2) = agent.model.q(&z, &a);
+        for out in [reward, q1, q2] {
+            assert_eq!(f64::try_from(out.abs().max()).unwrap(), 0.0, "zeroed last layers predict exactly 0");
+        }
+        let vars = agent.model_vs.variables();
+        let w = &vars["h.0.weight"]; // [256, 5]: orthonormal columns
+        assert!(w.transpose(0, 1).matmul(w).allclose(&Tensor::eye(5, (Kind::Float, Device::Cpu)), 1e-4, 1e-4, false));
+        assert_eq!(f64::try_from(vars["d.1.bias"].abs().max()).unwrap(), 0.0);
+        let target = agent.target_vs.variables();
+        assert!(vars.iter().all(|(k, v)| target[k].equal(v)), "the target starts as a copy");
+    }
+
+    #[test]
+    fn the_policy_loss_leaves_q_unchanged() {
+        tch::manual_seed(1);
+        let mut agent = TdMpc::new(3, 1, small(), Device::Cpu).unwrap();
+        // Give Q something non-trivial to differentiate.
+        tch::no_grad(|| {
+            for (_, mut v) in agent.model_vs.variables() {
+                v.copy_(&(v.randn_like() * 0.1));
+            }
+        });
+        let before_model = snapshot(&agent.model_vs);
+        let before_pi = snapshot(&agent.pi_vs);
+        let zs: Vec<Tensor> = (0..3).map(|_| Tensor::randn([16, 8], (Kind::Float, Device::Cpu))).collect();
+        agent.update_pi(&zs);
+        let after_model = snapshot(&agent.model_vs);
+        assert!(before_model.iter().zip(&after_model).all(|(a, b)| a.1.equal(&b.1)), "model (incl. Q) unchanged");
+        let after_pi = snapshot(&agent.pi_vs);
+        assert!(before_pi.iter().zip(&after_pi).any(|(a, b)| !a.1.equal(&b.1)), "pi moved");
+    }
+
+    #[test]
+    fn the_target_is_an_exponential_moving_average() {
+        tch::manual_seed(2);
+        let mut agent = TdMpc::new(3, 1, small(), Device::Cpu).unwrap();
+        tch::no_grad(|| {
+            for (_, mut v) in agent.model_vs.variables() {
+                v.copy_(&v.randn_like());
+            }
+        });
+        let online = snapshot(&agent.model_vs);
+        let target = snapshot(&agent.target_vs);
+        agent.ema_target();
+        for ((name, o), (_, t)) in online.iter().zip(&target) {
+            let expected = t * 0.99 + o * 0.01;
+            assert!(agent.target_vs.variables()[name].allclose(&expected, 1e-6, 1e-7, false), "{name}");
+        }
+    }
+
+    #[test]
+    fn updates_run_and_move_the_target_every_update_freq() {
+        tch::manual_seed(3);
+        let mut agent = TdMpc::new(2, 1, small(), Device::Cpu).unwrap();
+        let mut replay = Replay::new(200, 2, 1, 5, 0.6, 0.4);
+        for e in 0..4 {
+            let len = 20;
+            replay.push(&Episode {
+                obs: (0..=len).flat_map(|t| [t as f32 / 20.0, e as f32]).collect(),
+                actions: (0..len).map(|t| ((t * 7) % 5) as f32 / 5.0 - 0.5).collect(),
+                rewards: (0..len).map(|t| t as f32 / 20.0).collect(),
+                terminated: e % 2 == 0,
+            });
+        }
+        let target = snapshot(&agent.target_vs);
+        let first = agent.update(&mut replay);
+        assert!(snapshot(&agent.target_vs).iter().zip(&target).all(|(a, b)| a.1.equal(&b.1)), "no EMA after 1 update");
+        let mut last = first;
+        for _ in 0..60 {
+            last = agent.update(&mut replay);
+        }
+        assert!(snapshot(&agent.target_vs).iter().zip(&target).any(|(a, b)| !a.1.equal(&b.1)), "EMA after 2 updates");
+        assert!([last.consistency, last.reward, last.value, last.pi, last.grad_norm].iter().all(|x| x.is_finite()));
+        assert!(last.reward < first.reward, "reward loss falls: {} -> {}", first.reward, last.reward);
+        assert_eq!(agent.updates(), 61);
+    }
+
+    #[test]
+    fn gradient_clipping_matches_torch() {
+        let x = Tensor::from_slice(&[3.0f32, 4.0]).set_requires_grad(true);
+        (&x * &x).sum(Kind::Float).backward(); // grad = 2x = [6, 8], norm 10
+        let norm = clip_grad_norm(std::slice::from_ref(&x), 5.0);
+        assert!((norm - 10.0).abs() < 1e-6);
+        let g = Vec::<f32>::try_from(x.grad()).unwrap();
+        assert!((g[0] - 3.0).abs() < 1e-4 && (g[1] - 4.0).abs() < 1e-4, "{g:?}");
+    }
+}

@@ -1,0 +1,271 @@
+//! The hyperparameters, with the reference's names and defaults (shared/reference/TDMPC.md).
+
+use crate::TdmpcError;
+
+/// TD-MPC's configuration. Step counts are agent steps (one decision) unless named `env_`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    pub discount: f64,
+    pub action_repeat: usize,
+    /// Planner
+    pub iterations: usize,
+    pub num_samples: usize,
+    pub num_elites: usize,
+    pub mixture_coef: f64,
+    pub min_std: f64,
+    pub temperature: f64,
+    pub momentum: f64,
+    pub horizon: usize,
+    /// Learning
+    pub batch_size: usize,
+    pub lr: f64,
+    pub consistency_coef: f64,
+    pub reward_coef: f64,
+    pub value_coef: f64,
+    pub rho: f64,
+    pub grad_clip_norm: f64,
+    pub std_schedule: Linear,
+    pub horizon_schedule: Linear,
+    pub per_alpha: f64,
+    pub per_beta: f64,
+    pub seed_steps: usize,
+    pub update_freq: usize,
+    pub tau: f64,
+    /// Architecture
+    pub enc_dim: i64,
+    pub mlp_dim: i64,
+    pub latent_dim: i64,
+}
+
+/// A linear schedule from `start` to `end` over `duration` agent steps, then flat.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Linear {
+    pub start: f64,
+    pub end: f64,
+    pub duration: usize,
+}
+
+impl Linear {
+    pub fn at(&self, step: usize) -> f64 {
+        let mix = (step as f64 / self.duration.max(1) as f64).clamp(0.0, 1.0);
+        (1.0 - mix) * self.start + mix * self.end
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            discount: 0.99,
+            action_repeat: 4,
+            iterations: 6,
+            num_samples: 512,
+            num_elites: 64,
+            mixture_coef: 0.05,
+            min_std: 0.05,
+            temperature: 0.5,
+            momentum: 0.1,
+            horizon: 5,
+            batch_size: 512,
+            lr: 1e-3,
+            consistency_coef: 2.0,
+            reward_coef: 0.5,
+            value_coef: 0.1,
+            rho: 0.5,
+            grad_clip_norm: 10.0,
+            std_schedule: Linear { start: 0.5, end: 0.05, duration: 25_000 },
+            horizon_schedule: Linear { start: 1.0, end: 5.0, duration: 25_000 },
+            per_alpha: 0.6,
+            per_beta: 0.4,
+            seed_steps: 5_000,
+            update_freq: 2,
+            tau: 0.01,
+            enc_dim: 256,
+            mlp_dim: 512,
+            latent_dim: 50,
+        }
+    }
+}
+
+impl Config {
+    /// The reference's defaults for a DMControl domain (`cartpole`, `walker`, ...): action
+    /// repeat, and the humanoid and dog overrides. Other families use [`Config::default`]
+    /// with the action repeat their task gives.
+    pub fn for_dmc_domain(domain: &str) -> Self {
+        let mut cfg = Config::default();
+        cfg.action_repeat = match domain {
+            "cartpole" => 8,
+            "finger" | "walker" | "humanoid" | "dog" => 2,
+            _ => 4,
+        };
+        match domain {
+            "humanoid" => {
+                cfg.iterations = 12;
+                cfg.latent_dim = 100;
+            }
+            "dog" => {
+                cfg.iterations = 8;
+                cfg.latent_dim = 100;
+                cfg.batch_size = 2048;
+                cfg.lr = 3e-4;
+            }
+            _ => {}
+        }
+        cfg
+    }
+
+    /// Trajectories drawn from the policy in each planning call (reference: int(coef * samples)).
+    pub fn num_pi_trajs(&self) -> usize {
+        (self.mixture_coef * self.num_samples as f64) as usize
+    }
+
+    /// Set one key from text, as `--set key=value` and suite files do. Schedules take
+    /// `start,end,duration` (e.g. `std_schedule=0.5,0.05,25000`).
+    pub fn set(&mut self, key: &str, value: &str) -> Result<(), TdmpcError> {
+        let bad = |expected: &str| TdmpcError::Config(format!("{key}={value:?}: expected {expected}"));
+        let float = || value.trim().parse::<f64>().map_err(|_| bad("a number"));
+        let count = || value.trim().parse::<usize>().map_err(|_| bad("a non-negative integer"));
+        let schedule = || -> Result<Linear, TdmpcError> {
+            let parts: Vec<&str> = value.split(',').map(str::trim).collect();
+            match parts[..] {
+                [s, e, d] => Ok(Linear {
+                    start: s.parse().map_err(|_| bad("start,end,duration"))?,
+                    end: e.parse().map_err(|_| bad("start,end,duration"))?,
+                    duration: d.parse().map_err(|_| bad("start,end,duration"))?,
+                }),
+                _ => Err(bad("start,end,duration")),
+            }
+        };
+        match key {
+            "discount" => self.discount = float()?,
+            "action_repeat" => self.action_repeat = count()?,
+            "iterations" => self.iterations = count()?,
+            "num_samples" => self.num_samples = count()?,
+            "num_elites" => self.num_elites = count()?,
+            "mixture_coef" => self.mixture_coef = float()?,
+            "min_std" => self.min_std = float()?,
+            "temperature" => self.temperature = float()?,
+            "momentum" => self.momentum = float()?,
+            "horizon" => self.horizon = count()?,
+            "batch_size" => self.batch_size = count()?,
+            "lr" => self.lr = float()?,
+            "consistency_coef" => self.consistency_coef = float()?,
+            "reward_coef" => self.reward_coef = float()?,
+            "value_coef" => self.value_coef = float()?,
+            "rho" => self.rho = float()?,
+            "grad_clip_norm" => self.grad_clip_norm = float()?,
+            "std_schedule" => self.std_schedule = schedule()?,
+            "horizon_schedule" => self.horizon_schedule = schedule()?,
+            "per_alpha" => self.per_alpha = float()?,
+            "per_beta" => self.per_beta = float()?,
+            "seed_steps" => self.seed_steps = count()?,
+            "update_freq" => self.update_freq = count()?,
+            "tau" => self.tau = float()?,
+            "enc_dim" => self.enc_dim = count()? as i64,
+            "mlp_dim" => self.mlp_dim = count()? as i64,
+            "latent_dim" => self.latent_dim = count()? as i64,
+            _ => {
+                let near: Vec<&str> =
+                    Self::KEYS.iter().copied().filter(|k| strsim_like(k, key)).collect();
+                return Err(TdmpcError::Config(format!(
+                    "unknown key {key:?}{}; keys: {}",
+                    if near.is_empty() { String::new() } else { format!(" (did you mean {}?)", near.join(", ")) },
+                    Self::KEYS.join(", ")
+                )));
+            }
+        }
+        self.validate()
+    }
+
+    pub const KEYS: &'static [&'static str] = &[
+        "discount", "action_repeat", "iterations", "num_samples", "num_elites", "mixture_coef", "min_std",
+        "temperature", "momentum", "horizon", "batch_size", "lr", "consistency_coef", "reward_coef", "value_coef",
+        "rho", "grad_clip_norm", "std_schedule", "horizon_schedule", "per_alpha", "per_beta", "seed_steps",
+        "update_freq", "tau", "enc_dim", "mlp_dim", "latent_dim",
+    ];
+
+    /// Reject combinations the algorithm cannot run with.
+    pub fn validate(&self) -> Result<(), TdmpcError> {
+        let fail = |why: String| Err(TdmpcError::Config(why));
+        if self.horizon == 0 || self.iterations == 0 || self.action_repeat == 0 || self.update_freq == 0 {
+            return fail("horizon, iterations, action_repeat and update_freq must be at least 1".into());
+        }
+        if self.num_elites == 0 || self.num_elites > self.num_samples + self.num_pi_trajs() {
+            return fail(format!(
+                "num_elites ({}) must be in 1..={} (num_samples + policy trajectories)",
+                self.num_elites,
+                self.num_samples + self.num_pi_trajs()
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.momentum) {
+            return fail("tau and momentum must lie in [0, 1]".into());
+        }
+        if self.batch_size == 0 || self.lr <= 0.0 || self.min_std <= 0.0 {
+            return fail("batch_size, lr and min_std must be positive".into());
+        }
+        Ok(())
+    }
+
+    /// Every key with its value, for manifests.
+    pub fn entries(&self) -> Vec<(&'static str, String)> {
+        let s = |l: &Linear| format!("{},{},{}", l.start, l.end, l.duration);
+        let values = [
+            self.discount.to_string(), self.action_repeat.to_string(), self.iterations.to_string(),
+            self.num_samples.to_string(), self.num_elites.to_string(), self.mixture_coef.to_string(),
+            self.min_std.to_string(), self.temperature.to_string(), self.momentum.to_string(),
+            self.horizon.to_string(), self.batch_size.to_string(), self.lr.to_string(),
+            self.consistency_coef.to_string(), self.reward_coef.to_string(), self.value_coef.to_string(),
+            self.rho.to_string(), self.grad_clip_norm.to_string(), s(&self.std_schedule),
+            s(&self.horizon_schedule), self.per_alpha.to_string(), self.per_beta.to_string(),
+            self.seed_steps.to_string(), self.update_freq.to_string(), self.tau.to_string(),
+            self.enc_dim.to_string(), self.mlp_dim.to_string(), self.latent_dim.to_string(),
+        ];
+        Self::KEYS.iter().copied().zip(values).collect()
+    }
+}
+
+fn strsim_like(known: &str, asked: &str) -> bool {
+    strsim::normalized_damerau_levenshtein(known, asked) > 0.7
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedules_are_linear_then_flat() {
+        let cfg = Config::default();
+        assert_eq!(cfg.std_schedule.at(0), 0.5);
+        assert!((cfg.std_schedule.at(12_500) - 0.275).abs() < 1e-12);
+        assert!((cfg.std_schedule.at(25_000) - 0.05).abs() < 1e-12);
+        assert!((cfg.std_schedule.at(90_000) - 0.05).abs() < 1e-12);
+        assert_eq!(cfg.horizon_schedule.at(0), 1.0);
+        assert_eq!(cfg.horizon_schedule.at(6_250), 2.0);
+        assert_eq!(cfg.horizon_schedule.at(50_000), 5.0);
+    }
+
+    #[test]
+    fn per_domain_defaults_follow_the_reference() {
+        assert_eq!(Config::for_dmc_domain("cartpole").action_repeat, 8);
+        assert_eq!(Config::for_dmc_domain("walker").action_repeat, 2);
+        assert_eq!(Config::for_dmc_domain("cheetah").action_repeat, 4);
+        let dog = Config::for_dmc_domain("dog");
+        assert_eq!((dog.iterations, dog.latent_dim, dog.batch_size, dog.lr), (8, 100, 2048, 3e-4));
+        let humanoid = Config::for_dmc_domain("humanoid");
+        assert_eq!((humanoid.iterations, humanoid.latent_dim, humanoid.action_repeat), (12, 100, 2));
+        assert_eq!(Config::default().num_pi_trajs(), 25);
+    }
+
+    #[test]
+    fn set_parses_values_and_rejects_bad_ones() {
+        let mut cfg = Config::default();
+        cfg.set("horizon", "3").unwrap();
+        cfg.set("std_schedule", "0.4, 0.1, 1000").unwrap();
+        assert_eq!(cfg.horizon, 3);
+        assert_eq!(cfg.std_schedule, Linear { start: 0.4, end: 0.1, duration: 1000 });
+        assert!(cfg.set("horizon", "three").unwrap_err().to_string().contains("non-negative integer"));
+        let unknown = cfg.set("horizn", "3").unwrap_err().to_string();
+        assert!(unknown.contains("did you mean horizon"), "{unknown}");
+        assert!(cfg.set("num_elites", "10000").is_err());
+        assert_eq!(cfg.entries().len(), Config::KEYS.len());
+    }
+}

@@ -1,0 +1,250 @@
+//! The planner: MPPI-style trajectory optimisation in TOLD's latent space, with trajectories
+//! from the policy mixed in and a TD-learned terminal value (the reference calls it "CEM").
+
+use tch::{Kind, Tensor};
+
+use crate::Config;
+use crate::model::{Policy, Told};
+
+/// What planning needs of a model: latent dynamics with reward, the policy prior, and the
+/// terminal value. TOLD is one ([`Learned`]); tests plug in models with known optima.
+pub trait WorldModel {
+    fn action_dim(&self) -> i64;
+    /// (next latent, predicted reward [N, 1]).
+    fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor);
+    /// The policy's action with the planner's noise level (min_std).
+    fn policy(&self, z: &Tensor) -> Tensor;
+    /// min(Q1, Q2)(z, pi(z)): the value beyond the horizon, [N, 1].
+    fn terminal_value(&self, z: &Tensor) -> Tensor;
+}
+
+/// TOLD and pi as the planner sees them.
+#[derive(Debug, Clone, Copy)]
+pub struct Learned<'a> {
+    pub model: &'a Told,
+    pub policy: &'a Policy,
+    pub min_std: f64,
+}
+
+impl WorldModel for Learned<'_> {
+    fn action_dim(&self) -> i64 {
+        self.policy.action_dim()
+    }
+    fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
+        self.model.next(z, a)
+    }
+    fn policy(&self, z: &Tensor) -> Tensor {
+        self.policy.act(z, self.min_std)
+    }
+    fn terminal_value(&self, z: &Tensor) -> Tensor {
+        self.model.min_q(z, &self.policy(z))
+    }
+}
+
+/// A planning call's result, with the statistics worth logging.
+#[derive(Debug)]
+pub struct Plan {
+    /// The action to take, [E, A].
+    pub action: Tensor,
+    /// The first action of the elite that was drawn, before exploration noise, [E, A].
+    pub elite_action: Tensor,
+    /// The final std of the first step, [E, A].
+    pub std: Tensor,
+}
+
+/// What the planner keeps between calls within an episode: the previous plan's mean.
+#[derive(Debug, Default)]
+pub struct PlanState {
+    prev_mean: Option<Tensor>,
+}
+
+impl PlanState {
+    /// Forget the previous plan (at the start of an episode).
+    pub fn reset(&mut self) {
+        self.prev_mean = None;
+    }
+}
+
+/// One planning call's inputs that change with training progress.
+#[derive(Debug, Clone, Copy)]
+pub struct PlanParams {
+    /// Planning horizon H_t = int(min(horizon, horizon_schedule(step))).
+    pub horizon: usize,
+    /// The std floor, std_schedule(step).
+    pub std_floor: f64,
+    /// Add std[0] * N(0, 1) exploration noise to the action (training) or not (evaluation).
+    pub explore: bool,
+}
+
+impl PlanParams {
+    pub fn at_step(cfg: &Config, step: usize, explore: bool) -> Self {
+        let horizon = cfg.horizon_schedule.at(step).min(cfg.horizon as f64) as usize;
+        PlanParams { horizon: horizon.max(1), std_floor: cfg.std_schedule.at(step), explore }
+    }
+}
+
+/// G = sum_t gamma^t r_hat_t + gamma^H min(Q1, Q2)(z_H, pi(z_H)) for each trajectory.
+/// z: [N, latent]; actions: [H, N, A]. Returns [N, 1].
+pub fn estimate_value(model: &impl WorldModel, discount: f64, z: &Tensor, actions: &Tensor) -> Tensor {
+    let horizon = actions.size()[0];
+    let mut z = z.shallow_clone();
+    let mut g = Tensor::zeros([z.size()[0], 1], (Kind::Float, z.device()));
+    let mut weight = 1.0;
+    for t in 0..horizon {
+        let (next, reward) = model.next(&z, &actions.get(t));
+        g = g + reward * weight;
+        weight *= discount;
+        z = next;
+    }
+    g + model.terminal_value(&z) * weight
+}
+
+/// Plan from the latent states `z0` ([E, latent], one row per environment) and return the
+/// actions to take, [E, A]. Rows are independent: E = 1 for one env, E = n for a batched
+/// evaluation over n envs.
+pub fn plan(model: &impl WorldModel, cfg: &Config, z0: &Tensor, state: &mut PlanState, params: PlanParams) -> Plan {
+    let _guard = tch::no_grad_guard();
+    let (envs, h) = (z0.size()[0], params.horizon as i64);
+    let (samples, pi_trajs, elites) = (cfg.num_samples as i64, cfg.num_pi_trajs() as i64, cfg.num_elites as i64);
+    let total = samples + pi_trajs;
+    let (device, action_dim) = (z0.device(), model.action_dim());
+
+    // Policy trajectories, rolled through the dynamics: [H, E * pi_trajs, A].
+    let pi_actions = (pi_trajs > 0).then(|| {
+        let mut z = z0.repeat_interleave_self_int(pi_trajs, 0, None);
+        let mut acts = Vec::with_capacity(h as usize);
+        for _ in 0..h {
+            let a = model.policy(&z);
+            z = model.next(&z, &a).0;
+            acts.push(a);
+        }
+        Tensor::stack(&acts, 0).reshape([h, envs, pi_trajs, action_dim])
+    });
+    let z = z0.repeat_interleave_self_int(total, 0, None); // [E * total, latent]
+
+    // The Gaussian over action sequences, per env: [H, E, A].
+    let mut mean = Tensor::zeros([h, envs, action_dim], (Kind::Float, device));
+    let mut std = Tensor::full([h, envs, action_dim], 2.0, (Kind::Float, device));
+    if let Some(prev) = &state.prev_mean
+        && prev.size() == mean.size()
+        && h > 1
+    {
+        mean.narrow(0, 0, h - 1).copy_(&prev.narrow(0, 1, h - 1));
+    }
+
+    let mut elite_actions = Tensor::zeros([h, envs, elites, action_dim], (Kind::Float, device));
+    let mut score = Tensor::zeros([envs, elites], (Kind::Float, device));
+    for _ in 0..cfg.iterations {
+        let noise = Tensor::randn([h, envs, samples, action_dim], (Kind::Float, device));
+        let mut actions = (mean.unsqueeze(2) + std.unsqueeze(2) * noise).clamp(-1.0, 1.0);
+        if let Some(pi) = &pi_actions {
+            actions = Tensor::cat(&[actions, pi.shallow_clone()], 2);
+        }
+        let value = estimate_value(model, cfg.discount, &z, &actions.reshape([h, envs * total, action_dim]))
+            .nan_to_num(0.0, None, None)
+            .reshape([envs, total]);
+        let (elite_value, elite_idx) = value.topk(elites, 1, true, true);
+        let gather_idx = elite_idx.unsqueeze(0).unsqueeze(-1).expand([h, envs, elites, action_dim], false);
+        elite_actions = actions.gather(2, &gather_idx, false);
+        let max_value = elite_value.max_dim(1, true).0;
+        score = ((elite_value - max_value) * cfg.temperature).exp();
+        score = &score / score.sum_dim_intlist(1, true, Kind::Float);
+        let w = score.unsqueeze(0).unsqueeze(-1); // [1, E, elites, 1]
+        let denom = score.sum_dim_intlist(1, true, Kind::Float).unsqueeze(0) + 1e-9; // [1, E, 1]
+        let new_mean = (&w * &elite_actions).sum_dim_intlist(2, false, Kind::Float) / &denom;
+        let new_std = ((&w * (&elite_actions - new_mean.unsqueeze(2)).square()).sum_dim_intlist(2, false, Kind::Float)
+            / &denom)
+            .sqrt()
+            .clamp(params.std_floor, 2.0);
+        mean = &mean * cfg.momentum + new_mean * (1.0 - cfg.momentum);
+        std = new_std;
+    }
+
+    // Take the first action of one elite, drawn with probability proportional to its score.
+    let pick = score.multinomial(1, true); // [E, 1]
+    let pick_idx = pick.unsqueeze(0).unsqueeze(-1).expand([h, envs, 1, action_dim], false);
+    let chosen = elite_actions.gather(2, &pick_idx, false).squeeze_dim(2); // [H, E, A]
+    state.prev_mean = Some(mean);
+    let (elite_action, std) = (chosen.get(0), std.get(0));
+    let action = if params.explore {
+        // The reference leaves this unclamped; we clamp so that every env gets a legal action
+        // (dm_control clips controls to the same range anyway).
+        (&elite_action + &std * elite_action.randn_like()).clamp(-1.0, 1.0)
+    } else {
+        elite_action.shallow_clone()
+    };
+    Plan { action, elite_action, std }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// z' = z + a, r = -(z' - goal)^2, no terminal value, a policy prior of zeros.
+    struct LinearQuadratic {
+        goal: f64,
+    }
+
+    impl WorldModel for LinearQuadratic {
+        fn action_dim(&self) -> i64 {
+            1
+        }
+        fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
+            let next = z + a;
+            let reward = -(&next - self.goal).square();
+            (next, reward)
+        }
+        fn policy(&self, z: &Tensor) -> Tensor {
+            z.zeros_like()
+        }
+        fn terminal_value(&self, z: &Tensor) -> Tensor {
+            z.zeros_like()
+        }
+    }
+
+    fn params(explore: bool) -> PlanParams {
+        PlanParams { horizon: 3, std_floor: 0.05, explore }
+    }
+
+    #[test]
+    fn finds_the_optimum_of_a_known_model_for_each_env() {
+        tch::manual_seed(0);
+        let cfg = Config::default();
+        let z0 = Tensor::from_slice(&[0.0f32, 0.5, -0.2]).reshape([3, 1]);
+        let plan = plan(&LinearQuadratic { goal: 0.6 }, &cfg, &z0, &mut PlanState::default(), params(false));
+        let first = Vec::<f32>::try_from(plan.action.reshape([-1])).unwrap();
+        // The best first action moves each env straight to the goal.
+        for (got, want) in first.iter().zip([0.6f32, 0.1, 0.8]) {
+            assert!((got - want).abs() < 0.08, "first actions {first:?}, optimum [0.6, 0.1, 0.8]");
+        }
+    }
+
+    #[test]
+    fn evaluation_adds_no_noise_and_training_does() {
+        let cfg = Config::default();
+        let z0 = Tensor::zeros([2, 1], (Kind::Float, tch::Device::Cpu));
+        let model = LinearQuadratic { goal: 0.3 };
+        let eval = plan(&model, &cfg, &z0, &mut PlanState::default(), params(false));
+        assert!(eval.action.equal(&eval.elite_action));
+        let train = plan(&model, &cfg, &z0, &mut PlanState::default(), params(true));
+        assert!(!train.action.equal(&train.elite_action));
+        assert!(f64::try_from(train.action.abs().max()).unwrap() <= 1.0);
+    }
+
+    #[test]
+    fn warm_starts_from_the_previous_plan_within_an_episode() {
+        let cfg = Config { iterations: 1, ..Config::default() };
+        let z0 = Tensor::zeros([1, 1], (Kind::Float, tch::Device::Cpu));
+        let mut state = PlanState::default();
+        plan(&LinearQuadratic { goal: 0.6 }, &cfg, &z0, &mut state, params(false));
+        let prev = state.prev_mean.as_ref().unwrap().shallow_clone();
+        // With momentum 1 the mean stays where the warm start put it: prev shifted by one.
+        let frozen = Config { momentum: 1.0, ..cfg };
+        plan(&LinearQuadratic { goal: 0.6 }, &frozen, &z0, &mut state, params(false));
+        let mean = state.prev_mean.as_ref().unwrap();
+        assert!(mean.narrow(0, 0, 2).allclose(&prev.narrow(0, 1, 2), 1e-6, 1e-6, false));
+        assert_eq!(f64::try_from(mean.get(2).sum(Kind::Float)).unwrap(), 0.0, "the new last step starts at 0");
+        state.reset();
+        assert!(state.prev_mean.is_none());
+    }
+}

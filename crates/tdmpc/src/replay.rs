@@ -1,0 +1,299 @@
+//! Prioritised replay of (H+1)-step sequences that never cross an episode end.
+//!
+//! Storage is one ring of slots. An episode of T transitions takes T + 1 slots: slot i holds
+//! o_i, a_i, r_i (the reward after a_i), and the last slot holds o_T alone. So the next
+//! observation of slot i is the observation of slot i + 1, and a sequence starting at slot i
+//! is valid when i + H <= T: only those starts get a priority above 0.
+
+use tch::{Device, Kind, Tensor};
+
+/// A finished episode, as the agent loop collects it.
+#[derive(Debug, Clone, Default)]
+pub struct Episode {
+    /// T + 1 observations, flattened: o_0 (the reset observation) .. o_T.
+    pub obs: Vec<f32>,
+    /// T actions, flattened.
+    pub actions: Vec<f32>,
+    /// T rewards.
+    pub rewards: Vec<f32>,
+    /// Whether o_T is a true terminal state (no bootstrap from it).
+    pub terminated: bool,
+}
+
+impl Episode {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+}
+
+/// A batch of sequences, time first: obs [H+1, B, obs], action [H, B, A], reward [H, B, 1],
+/// terminal [H, B, 1] (1 where obs t+1 is terminal), weights [B], idxs [B].
+#[derive(Debug)]
+pub struct Batch {
+    pub obs: Tensor,
+    pub action: Tensor,
+    pub reward: Tensor,
+    pub terminal: Tensor,
+    pub weights: Tensor,
+    pub idxs: Tensor,
+}
+
+#[derive(Debug)]
+pub struct Replay {
+    capacity: i64,
+    horizon: i64,
+    alpha: f64,
+    beta: f64,
+    obs: Tensor,
+    action: Tensor,
+    reward: Tensor,
+    terminal: Tensor,
+    priority: Tensor,
+    max_priority: f64,
+    /// Next slot to write; slots written in total (for "full").
+    cursor: i64,
+    written: i64,
+}
+
+impl Replay {
+    pub fn new(capacity: usize, obs_dim: usize, action_dim: usize, horizon: usize, alpha: f64, beta: f64) -> Self {
+        let (c, opts) = (capacity as i64, (Kind::Float, Device::Cpu));
+        Replay {
+            capacity: c,
+            horizon: horizon as i64,
+            alpha,
+            beta,
+            obs: Tensor::zeros([c, obs_dim as i64], opts),
+            action: Tensor::zeros([c, action_dim as i64], opts),
+            reward: Tensor::zeros([c], opts),
+            terminal: Tensor::zeros([c], opts),
+            priority: Tensor::zeros([c], opts),
+            max_priority: 1.0,
+            cursor: 0,
+            written: 0,
+        }
+    }
+
+    /// Slots in use.
+    pub fn len(&self) -> usize {
+        self.written.min(self.capacity) as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.written == 0
+    }
+
+    /// Bytes held per slot: the observation, action and reward, plus terminal and priority.
+    pub fn bytes_per_slot(&self) -> usize {
+        4 * (self.obs.size()[1] + self.action.size()[1] + 3) as usize
+    }
+
+    /// Whether any valid sequence start exists.
+    pub fn can_sample(&self) -> bool {
+        self.priority.sum(Kind::Float).double_value(&[]) > 0.0
+    }
+
+    /// Store an episode; its valid starts enter at the current maximum priority.
+    pub fn push(&mut self, episode: &Episode) {
+        let t = episode.len() as i64;
+        let (obs_dim, act_dim) = (self.obs.size()[1], self.action.size()[1]);
+        let slots = Tensor::arange_start(self.cursor, self.cursor + t + 1, (Kind::Int64, Device::Cpu))
+            .remainder(self.capacity);
+        let obs = Tensor::from_slice(&episode.obs).reshape([t + 1, obs_dim]);
+        // The last slot has no action or reward of its own.
+        let actions = Tensor::cat(&[Tensor::from_slice(&episode.actions).reshape([t, act_dim]), Tensor::zeros([1, act_dim], (Kind::Float, Device::Cpu))], 0);
+        let rewards = Tensor::cat(&[Tensor::from_slice(&episode.rewards), Tensor::zeros([1], (Kind::Float, Device::Cpu))], 0);
+        let terminal = Tensor::zeros([t + 1], (Kind::Float, Device::Cpu));
+        if episode.terminated {
+            // Marks the transition into o_T, stored with slot T - 1.
+            let _ = terminal.get(t - 1).fill_(1.0);
+        }
+        let starts = Tensor::arange(t + 1, (Kind::Int64, Device::Cpu)).le(t - self.horizon);
+        let priority = starts.to_kind(Kind::Float) * self.max_priority;
+        for (store, value) in [(&self.obs, obs), (&self.action, actions)] {
+            let _ = store.shallow_clone().index_copy_(0, &slots, &value);
+        }
+        for (store, value) in [(&self.reward, rewards), (&self.terminal, terminal), (&self.priority, priority)] {
+            let _ = store.shallow_clone().index_copy_(0, &slots, &value);
+        }
+        // Overwritten slots may have been the tail of an older episode's sequence: the H
+        // slots before this episode can no longer start one.
+        if self.written >= self.capacity {
+            let before = Tensor::arange_start(self.cursor - self.horizon, self.cursor, (Kind::Int64, Device::Cpu))
+                .remainder(self.capacity);
+            let _ = self.priority.index_fill_(0, &before, 0.0);
+        }
+        self.cursor = (self.cursor + t + 1) % self.capacity;
+        self.written += t + 1;
+    }
+
+    /// Sample `batch` sequences with probability proportional to priority^alpha, with
+    /// importance weights (N P)^-beta divided by their maximum.
+    pub fn sample(&self, batch: usize) -> Batch {
+        let probs = self.priority.pow_tensor_scalar(self.alpha);
+        let probs = &probs / probs.sum(Kind::Float);
+        let idxs = probs.multinomial(batch as i64, true);
+        let n = self.len() as f64;
+        let weights = (probs.index_select(0, &idxs) * n).pow_tensor_scalar(-self.beta);
+        let weights = &weights / weights.max();
+        let steps = Tensor::arange(self.horizon + 1, (Kind::Int64, Device::Cpu)).unsqueeze(1);
+        let seq = (idxs.unsqueeze(0) + steps).remainder(self.capacity); // [H+1, B]
+        let flat = seq.reshape([-1]);
+        let gather = |store: &Tensor| {
+            let rows = store.index_select(0, &flat);
+            let mut shape = vec![self.horizon + 1, batch as i64];
+            shape.extend(&store.size()[1..]);
+            rows.reshape(shape)
+        };
+        let h = self.horizon;
+        Batch {
+            obs: gather(&self.obs),
+            action: gather(&self.action).narrow(0, 0, h),
+            reward: gather(&self.reward).narrow(0, 0, h).unsqueeze(-1),
+            terminal: gather(&self.terminal).narrow(0, 0, h).unsqueeze(-1),
+            weights,
+            idxs,
+        }
+    }
+
+    /// New priorities for sampled starts (the L1 TD errors), plus 1e-6.
+    pub fn update_priorities(&mut self, idxs: &Tensor, priorities: &Tensor) {
+        let new = priorities.reshape([-1]).to_kind(Kind::Float) + 1e-6;
+        self.max_priority = self.max_priority.max(new.max().double_value(&[]));
+        let _ = self.priority.index_copy_(0, idxs, &new);
+    }
+
+    /// All state, for checkpoints: (name, tensor) pairs, plus the scalars.
+    pub fn tensors(&self) -> Vec<(&'static str, &Tensor)> {
+        vec![
+            ("obs", &self.obs),
+            ("action", &self.action),
+            ("reward", &self.reward),
+            ("terminal", &self.terminal),
+            ("priority", &self.priority),
+        ]
+    }
+
+    pub fn counters(&self) -> (f64, i64, i64) {
+        (self.max_priority, self.cursor, self.written)
+    }
+
+    /// Restore from [`Replay::tensors`] and [`Replay::counters`].
+    pub fn restore(&mut self, tensors: &[(String, Tensor)], (max_priority, cursor, written): (f64, i64, i64)) {
+        for (name, value) in tensors {
+            let store = match name.as_str() {
+                "obs" => &mut self.obs,
+                "action" => &mut self.action,
+                "reward" => &mut self.reward,
+                "terminal" => &mut self.terminal,
+                "priority" => &mut self.priority,
+                _ => continue,
+            };
+            *store = value.shallow_clone();
+        }
+        (self.max_priority, self.cursor, self.written) = (max_priority, cursor, written);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An episode whose observations are [episode, step], actions [10 * episode + step],
+    /// rewards the step index: every sampled value says where it came from.
+    fn tagged(episode: usize, len: usize, terminated: bool) -> Episode {
+        Episode {
+            obs: (0..=len).flat_map(|t| [episode as f32, t as f32]).collect(),
+            actions: (0..len).map(|t| (10 * episode + t) as f32).collect(),
+            rewards: (0..len).map(|t| t as f32).collect(),
+            terminated,
+        }
+    }
+
+    fn rows(t: &Tensor) -> Vec<Vec<f32>> {
+        let t = t.reshape([t.size()[0], -1]);
+        (0..t.size()[0]).map(|i| Vec::<f32>::try_from(t.get(i)).unwrap()).collect()
+    }
+
+    #[test]
+    fn sequences_are_consecutive_steps_of_one_episode() {
+        let mut replay = Replay::new(1000, 2, 1, 5, 0.6, 0.4);
+        for (e, len) in [(1, 7), (2, 12), (3, 4), (4, 5)] {
+            replay.push(&tagged(e, len, e == 2));
+        }
+        tch::manual_seed(0);
+        let batch = replay.sample(2000);
+        assert_eq!(batch.obs.size(), vec![6, 2000, 2]);
+        assert_eq!(batch.action.size(), vec![5, 2000, 1]);
+        let (mut saw_reset, mut saw_last) = (false, false);
+        for b in 0..2000 {
+            let obs = rows(&batch.obs.select(1, b));
+            let (episode, start) = (obs[0][0], obs[0][1]);
+            assert_ne!(episode, 3.0, "a 4-step episode holds no 5-step sequence");
+            for (t, o) in obs.iter().enumerate() {
+                assert_eq!(o, &vec![episode, start + t as f32], "obs t+1 is exactly one step after obs t");
+            }
+            for t in 0..5 {
+                let a = batch.action.get(t).get(b).double_value(&[0]) as f32;
+                assert_eq!(a, 10.0 * episode + start + t as f32, "action t belongs to obs t");
+                assert_eq!(batch.reward.get(t).get(b).double_value(&[0]) as f32, start + t as f32);
+                let terminal = batch.terminal.get(t).get(b).double_value(&[0]);
+                let into_last = episode == 2.0 && start + t as f32 == 11.0;
+                assert_eq!(terminal, if into_last { 1.0 } else { 0.0 }, "only the step into o_T of a terminated episode");
+            }
+            saw_reset |= start == 0.0;
+            saw_last |= episode == 2.0 && start == 7.0;
+        }
+        assert!(saw_reset, "the reset observation is stored and sampled");
+        assert!(saw_last, "the sequence ending at the final observation is sampled");
+    }
+
+    #[test]
+    fn priorities_and_weights_follow_the_formula() {
+        let mut replay = Replay::new(100, 2, 1, 2, 0.6, 0.4);
+        replay.push(&tagged(0, 4, false)); // 5 slots, starts 0..=2 valid
+        replay.update_priorities(&Tensor::from_slice(&[0i64, 1, 2]), &Tensor::from_slice(&[1.0f32, 4.0, 9.0]));
+        let p: Vec<f64> = [1.0, 4.0, 9.0].iter().map(|x: &f64| (x + 1e-6).powf(0.6)).collect();
+        let total: f64 = p.iter().sum();
+        tch::manual_seed(1);
+        let batch = replay.sample(4000);
+        let idxs = Vec::<i64>::try_from(&batch.idxs).unwrap();
+        for (i, &pi) in p.iter().enumerate() {
+            let freq = idxs.iter().filter(|&&k| k == i as i64).count() as f64 / 4000.0;
+            assert!((freq - pi / total).abs() < 0.03, "start {i}: sampled {freq}, expected {}", pi / total);
+        }
+        // (N P)^-beta / max, with N the 5 stored slots; the max belongs to the least likely start.
+        let weights = Vec::<f32>::try_from(&batch.weights).unwrap();
+        let raw = |i: usize| (5.0 * p[i] / total).powf(-0.4);
+        for (k, &w) in idxs.iter().zip(&weights) {
+            assert!((f64::from(w) - raw(*k as usize) / raw(0)).abs() < 1e-5);
+        }
+        // New episodes enter at the maximum priority seen.
+        replay.push(&tagged(1, 3, false));
+        let priority = Vec::<f32>::try_from(&replay.priority).unwrap();
+        assert!((priority[5] - 9.0).abs() < 1e-4 && (priority[6] - 9.0).abs() < 1e-4, "{priority:?}");
+        assert_eq!((priority[7], priority[8]), (0.0, 0.0), "starts too late for a 2-step sequence");
+    }
+
+    #[test]
+    fn overwriting_old_slots_never_yields_a_mixed_sequence() {
+        let mut replay = Replay::new(23, 2, 1, 3, 0.6, 0.4);
+        for e in 0..9 {
+            replay.push(&tagged(e, 6, false));
+        }
+        tch::manual_seed(2);
+        let batch = replay.sample(500);
+        for b in 0..500 {
+            let obs = rows(&batch.obs.select(1, b));
+            for (t, o) in obs.iter().enumerate() {
+                assert_eq!(o, &vec![obs[0][0], obs[0][1] + t as f32]);
+            }
+        }
+        assert_eq!(replay.len(), 23);
+        assert_eq!(replay.bytes_per_slot(), 4 * (2 + 1 + 3));
+    }
+}
