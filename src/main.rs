@@ -36,6 +36,43 @@ enum Command {
         #[arg(long)]
         action_repeat: Option<usize>,
     },
+    /// Train one agent on one task and write DIR/{manifest.json,eval.csv,train.csv}; an
+    /// existing DIR with a checkpoint is resumed.
+    Train {
+        #[arg(long)]
+        task: String,
+        /// The algorithm: tdmpc.
+        #[arg(long, default_value = "tdmpc")]
+        algo: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Budget in env steps (agent steps x action repeat).
+        #[arg(long, default_value_t = 100_000)]
+        env_steps: u64,
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Evaluate every this many env steps (and at 0 and at the end).
+        #[arg(long, default_value_t = suite::protocol::EVAL_EVERY_ENV_STEPS)]
+        eval_every: u64,
+        #[arg(long, default_value_t = suite::protocol::EVAL_EPISODES)]
+        eval_episodes: usize,
+        /// Override a config key, e.g. --set horizon=3 (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_key_value)]
+        set: Vec<(String, String)>,
+        /// Torch threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// The suite name written into the CSV rows.
+        #[arg(long, default_value = "train")]
+        suite: String,
+    },
+}
+
+fn parse_key_value(text: &str) -> Result<(String, String), String> {
+    text.split_once('=')
+        .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
+        .filter(|(k, _)| !k.is_empty())
+        .ok_or_else(|| format!("{text:?} is not KEY=VALUE"))
 }
 
 fn main() -> std::process::ExitCode {
@@ -57,6 +94,34 @@ fn run(cli: Cli) -> Result<()> {
             };
             gym::python::init(cli.venv.as_deref())?;
             envs(&families)
+        }
+        Command::Train { task, algo, seed, env_steps, out, eval_every, eval_episodes, set, threads, suite } => {
+            let task: TaskId = task.parse()?;
+            if algo != "tdmpc" {
+                bail!("unknown --algo {algo:?}: this build trains tdmpc (SAC baselines are the next issue)");
+            }
+            if eval_every == 0 || eval_episodes == 0 {
+                bail!("--eval-every and --eval-episodes must be at least 1");
+            }
+            gym::python::init(cli.venv.as_deref())?;
+            let mut args = suite::tdmpc_run::TrainArgs::new(task, seed, env_steps, out);
+            args.eval_every = eval_every;
+            args.eval_episodes = eval_episodes;
+            args.overrides = set;
+            args.suite = suite;
+            if let Some(threads) = threads {
+                args.threads = threads.max(1);
+            }
+            let started = Instant::now();
+            let mean = suite::tdmpc_run::train(&args)?;
+            println!(
+                "{} seed {}: final eval return {mean:.1} ({:.0} s); results in {}",
+                args.task,
+                args.seed,
+                started.elapsed().as_secs_f64(),
+                args.out.display()
+            );
+            Ok(())
         }
         Command::EnvCheck { task, seed, action_repeat } => {
             let task: TaskId = task.parse()?;

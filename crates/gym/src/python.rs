@@ -192,3 +192,18 @@ pub fn task_ids(family: Family) -> Result<Vec<String>> {
             .map_err(|e| to_error(py, e, &format!("listing the {} tasks", family.prefix())))
     })
 }
+
+/// Installed versions of Python distributions (None where one is missing), for manifests.
+pub fn package_versions(names: &[&str]) -> Result<Vec<(String, Option<String>)>> {
+    init(None)?;
+    Python::attach(|py| {
+        let metadata = py.import("importlib.metadata").map_err(|e| to_error(py, e, "importing importlib.metadata"))?;
+        Ok(names
+            .iter()
+            .map(|name| {
+                let version = metadata.call_method1("version", (*name,)).and_then(|v| v.extract::<String>()).ok();
+                (name.to_string(), version)
+            })
+            .collect())
+    })
+}

@@ -4,6 +4,15 @@
 
 use gym::{ActionRepeat, Env, GymError, PyEnv, Space, TaskId};
 
+/// Python runs these tests one at a time. With several test threads inside the interpreter
+/// at once, a MuJoCo warning callback (NaN control) and another thread's GIL hand-over once
+/// deadlocked here; the product itself drives Python from one thread per process.
+static PYTHON: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    PYTHON.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 fn task(id: &str) -> TaskId {
     id.parse().unwrap()
 }
@@ -38,6 +47,7 @@ fn box_shape(space: &Space) -> Vec<usize> {
 
 #[test]
 fn dmc_cartpole_swingup_episodes() {
+    let _python = serial();
     let id = task("dmc:cartpole-swingup");
     let mut env = gym::make(&id, 1, None).unwrap();
     assert_eq!(env.repeat(), 8);
@@ -60,6 +70,7 @@ fn dmc_cartpole_swingup_episodes() {
 
 #[test]
 fn action_repeat_equals_stepping_by_hand_and_summing() {
+    let _python = serial();
     let id = task("dmc:cup-catch");
     let mut raw = PyEnv::make(&id, 3).unwrap();
     let mut repeated = ActionRepeat::new(PyEnv::make(&id, 3).unwrap(), 4).unwrap();
@@ -81,6 +92,7 @@ fn action_repeat_equals_stepping_by_hand_and_summing() {
 
 #[test]
 fn action_repeat_stops_at_the_episode_end() {
+    let _python = serial();
     let mut env = ActionRepeat::new(gym::toy::LineWalk::new(0.0, 10.0, 5), 3).unwrap();
     env.reset(0).unwrap();
     let first = env.step(&[0.0]).unwrap();
@@ -93,6 +105,7 @@ fn action_repeat_stops_at_the_episode_end() {
 
 #[test]
 fn metaworld_reach_episodes() {
+    let _python = serial();
     let id = task("mw:reach-v3");
     let mut env = gym::make(&id, 1, None).unwrap();
     assert_eq!(env.repeat(), 1);
@@ -115,6 +128,7 @@ fn metaworld_reach_episodes() {
 
 #[test]
 fn gymnasium_pendulum_episodes() {
+    let _python = serial();
     let id = task("gym:Pendulum-v1");
     let mut env = gym::make(&id, 1, None).unwrap();
     assert_eq!(box_shape(env.observation_space()), vec![3]);
@@ -132,6 +146,7 @@ fn gymnasium_pendulum_episodes() {
 
 #[test]
 fn unknown_task_names_the_near_matches() {
+    let _python = serial();
     let err = PyEnv::make(&task("dmc:cartpole-swingp"), 0).unwrap_err();
     match &err {
         GymError::UnknownTask { near, .. } => assert_eq!(near[0], "dmc:cartpole-swingup"),
@@ -145,6 +160,7 @@ fn unknown_task_names_the_near_matches() {
 
 #[test]
 fn python_exceptions_carry_the_traceback() {
+    let _python = serial();
     // Registered in Gymnasium, but Box2D is not in the venv: Gymnasium raises on make.
     let err = PyEnv::make(&task("gym:LunarLander-v3"), 0).unwrap_err();
     match &err {
@@ -158,6 +174,7 @@ fn python_exceptions_carry_the_traceback() {
 
 #[test]
 fn bad_actions_and_non_finite_values_are_errors() {
+    let _python = serial();
     let id = task("dmc:cartpole-swingup");
     let mut env = PyEnv::make(&id, 0).unwrap();
     assert!(matches!(env.step(&[0.0]), Err(GymError::NeedsReset { .. })));

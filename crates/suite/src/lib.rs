@@ -1,1 +1,25 @@
-//! Suites, cells, run directories and reports. Built in the grid and report issues.
+//! Everything between a task and a results directory: the run-directory schema (CSV files,
+//! manifest, checkpoints), the evaluation protocol shared by all algorithms, and the
+//! training loops. Suites, executors and reports build on these.
+
+pub mod protocol;
+pub mod run_dir;
+pub mod tdmpc_run;
+
+pub use run_dir::{RunDir, RunId};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SuiteError {
+    #[error(transparent)]
+    Gym(#[from] gym::GymError),
+    #[error(transparent)]
+    Tdmpc(#[from] tdmpc::TdmpcError),
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+    #[error("{path}: {source}")]
+    Io { path: std::path::PathBuf, source: std::io::Error },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+pub type Result<T, E = SuiteError> = std::result::Result<T, E>;

@@ -1,9 +1,10 @@
 //! The TD-MPC agent: TOLD, its EMA target, the policy, two Adam optimisers, and the update
 //! of the paper (shared/reference/TDMPC.md, "Update").
 
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
+use crate::adam::Adam;
 use crate::model::{Policy, Told, mse_rows};
 use crate::planner::{self, Learned, Plan, PlanParams, PlanState};
 use crate::replay::Replay;
@@ -29,8 +30,8 @@ pub struct TdMpc {
     target: Told,
     pi_vs: nn::VarStore,
     policy: Policy,
-    model_opt: nn::Optimizer,
-    pi_opt: nn::Optimizer,
+    model_opt: Adam,
+    pi_opt: Adam,
     updates: usize,
 }
 
@@ -46,8 +47,8 @@ impl TdMpc {
         target_vs.freeze();
         let pi_vs = nn::VarStore::new(device);
         let policy = Policy::new(&pi_vs.root(), action_dim, &cfg);
-        let model_opt = nn::Adam::default().build(&model_vs, cfg.lr)?;
-        let pi_opt = nn::Adam::default().build(&pi_vs, cfg.lr)?;
+        let model_opt = Adam::new(&model_vs, cfg.lr);
+        let pi_opt = Adam::new(&pi_vs, cfg.lr);
         Ok(TdMpc { cfg, device, model_vs, model, target_vs, target, pi_vs, policy, model_opt, pi_opt, updates: 0 })
     }
 
@@ -78,7 +79,8 @@ impl TdMpc {
         let cfg = &self.cfg;
         let batch = replay.sample(cfg.batch_size);
         let to = |t: &Tensor| t.to_device(self.device);
-        let (obs, action, reward, terminal) = (to(&batch.obs), to(&batch.action), to(&batch.reward), to(&batch.terminal));
+        let (obs, action, reward, terminal) =
+            (to(&batch.obs), to(&batch.action), to(&batch.reward), to(&batch.terminal));
         let horizon = cfg.horizon as i64;
 
         let mut z = self.model.encode(&obs.get(0));
@@ -100,10 +102,10 @@ impl TdMpc {
             z = next_z;
             zs.push(z.detach());
             let rho = cfg.rho.powi(t as i32);
-            consistency = consistency + mse_rows(&z, &target_z) * rho;
-            reward_loss = reward_loss + (reward_hat - reward.get(t)).square() * rho;
-            value_loss = value_loss + ((&q1 - &td_target).square() + (&q2 - &td_target).square()) * rho;
-            priority = priority + ((&q1 - &td_target).abs() + (&q2 - &td_target).abs()) * rho;
+            consistency += mse_rows(&z, &target_z) * rho;
+            reward_loss += (reward_hat - reward.get(t)).square() * rho;
+            value_loss += ((&q1 - &td_target).square() + (&q2 - &td_target).square()) * rho;
+            priority += ((&q1 - &td_target).abs() + (&q2 - &td_target).abs()) * rho;
         }
         let total = consistency.clamp_max(1e4) * cfg.consistency_coef
             + reward_loss.clamp_max(1e4) * cfg.reward_coef
@@ -112,13 +114,13 @@ impl TdMpc {
         self.model_opt.zero_grad();
         // The reference scales this gradient by 1/H with a hook; scaling the loss is the same.
         (&weighted / horizon as f64).backward();
-        let grad_norm = clip_grad_norm(&self.model_vs.trainable_variables(), cfg.grad_clip_norm);
+        let grad_norm = clip_grad_norm(&self.model_opt.parameters(), cfg.grad_clip_norm);
         self.model_opt.step();
         replay.update_priorities(&batch.idxs, &priority.clamp_max(1e4).detach().to_device(Device::Cpu));
 
         let pi = self.update_pi(&zs);
         self.updates += 1;
-        if self.updates % self.cfg.update_freq == 0 {
+        if self.updates.is_multiple_of(self.cfg.update_freq) {
             self.ema_target();
         }
         UpdateStats {
@@ -138,11 +140,11 @@ impl TdMpc {
         let mut loss = Tensor::zeros([], (Kind::Float, self.device));
         for (t, z) in zs.iter().enumerate() {
             let q = self.model.min_q(z, &self.policy.act(z, cfg.min_std));
-            loss = loss - q.mean(Kind::Float) * cfg.rho.powi(t as i32);
+            loss -= q.mean(Kind::Float) * cfg.rho.powi(t as i32);
         }
         self.pi_opt.zero_grad();
         loss.backward();
-        clip_grad_norm(&self.pi_vs.trainable_variables(), cfg.grad_clip_norm);
+        clip_grad_norm(&self.pi_opt.parameters(), cfg.grad_clip_norm);
         self.pi_opt.step();
         loss.double_value(&[])
     }
@@ -164,17 +166,36 @@ impl TdMpc {
         self.updates
     }
 
-    /// The variable stores and optimisers, for checkpoints.
-    pub fn stores(&self) -> [(&'static str, &nn::VarStore); 3] {
-        [("model", &self.model_vs), ("target", &self.target_vs), ("pi", &self.pi_vs)]
+    /// Everything an update depends on, named for a checkpoint: the three variable stores,
+    /// both optimisers' moments, and the update count.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut state = vec![("updates".to_string(), Tensor::from_slice(&[self.updates as i64]))];
+        for (prefix, vs) in [("model", &self.model_vs), ("target", &self.target_vs), ("pi", &self.pi_vs)] {
+            state.extend(vs.variables().into_iter().map(|(k, v)| (format!("{prefix}.{k}"), v)));
+        }
+        for (prefix, opt) in [("model_opt", &self.model_opt), ("pi_opt", &self.pi_opt)] {
+            state.extend(opt.state().into_iter().map(|(k, v)| (format!("{prefix}.{k}"), v)));
+        }
+        state
     }
 
-    pub fn stores_mut(&mut self) -> [(&'static str, &mut nn::VarStore); 3] {
-        [("model", &mut self.model_vs), ("target", &mut self.target_vs), ("pi", &mut self.pi_vs)]
-    }
-
-    pub fn set_updates(&mut self, updates: usize) {
-        self.updates = updates;
+    /// Restore from [`TdMpc::state`].
+    pub fn load_state(&mut self, lookup: &dyn Fn(&str) -> Option<Tensor>) -> Result<(), TdmpcError> {
+        let missing = |k: &str| TdmpcError::Checkpoint(format!("no entry {k}"));
+        self.updates = lookup("updates").ok_or_else(|| missing("updates"))?.int64_value(&[0]) as usize;
+        tch::no_grad(|| -> Result<(), TdmpcError> {
+            for (prefix, vs) in [("model", &self.model_vs), ("target", &self.target_vs), ("pi", &self.pi_vs)] {
+                for (k, mut v) in vs.variables() {
+                    let key = format!("{prefix}.{k}");
+                    v.copy_(&lookup(&key).ok_or_else(|| missing(&key))?);
+                }
+            }
+            Ok(())
+        })?;
+        for (prefix, opt) in [("model_opt", &mut self.model_opt), ("pi_opt", &mut self.pi_opt)] {
+            opt.load_state(&|k| lookup(&format!("{prefix}.{k}"))).map_err(TdmpcError::Checkpoint)?;
+        }
+        Ok(())
     }
 }
 
@@ -200,7 +221,15 @@ mod tests {
     use crate::replay::Episode;
 
     fn small() -> Config {
-        Config { enc_dim: 32, mlp_dim: 32, latent_dim: 8, batch_size: 16, num_samples: 32, num_elites: 4, ..Config::default() }
+        Config {
+            enc_dim: 32,
+            mlp_dim: 32,
+            latent_dim: 8,
+            batch_size: 16,
+            num_samples: 32,
+            num_elites: 4,
+            ..Config::default()
+        }
     }
 
     fn snapshot(vs: &nn::VarStore) -> Vec<(String, Tensor)> {

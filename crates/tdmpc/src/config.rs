@@ -87,30 +87,15 @@ impl Default for Config {
 }
 
 impl Config {
-    /// The reference's defaults for a DMControl domain (`cartpole`, `walker`, ...): action
-    /// repeat, and the humanoid and dog overrides. Other families use [`Config::default`]
-    /// with the action repeat their task gives.
+    /// The reference's overrides for a DMControl domain (humanoid, dog); every other domain
+    /// takes the defaults. Action repeat comes from the task (gym::TaskId).
     pub fn for_dmc_domain(domain: &str) -> Self {
-        let mut cfg = Config::default();
-        cfg.action_repeat = match domain {
-            "cartpole" => 8,
-            "finger" | "walker" | "humanoid" | "dog" => 2,
-            _ => 4,
-        };
+        let base = Config::default();
         match domain {
-            "humanoid" => {
-                cfg.iterations = 12;
-                cfg.latent_dim = 100;
-            }
-            "dog" => {
-                cfg.iterations = 8;
-                cfg.latent_dim = 100;
-                cfg.batch_size = 2048;
-                cfg.lr = 3e-4;
-            }
-            _ => {}
+            "humanoid" => Config { iterations: 12, latent_dim: 100, ..base },
+            "dog" => Config { iterations: 8, latent_dim: 100, batch_size: 2048, lr: 3e-4, ..base },
+            _ => base,
         }
-        cfg
     }
 
     /// Trajectories drawn from the policy in each planning call (reference: int(coef * samples)).
@@ -164,8 +149,7 @@ impl Config {
             "mlp_dim" => self.mlp_dim = count()? as i64,
             "latent_dim" => self.latent_dim = count()? as i64,
             _ => {
-                let near: Vec<&str> =
-                    Self::KEYS.iter().copied().filter(|k| strsim_like(k, key)).collect();
+                let near: Vec<&str> = Self::KEYS.iter().copied().filter(|k| strsim_like(k, key)).collect();
                 return Err(TdmpcError::Config(format!(
                     "unknown key {key:?}{}; keys: {}",
                     if near.is_empty() { String::new() } else { format!(" (did you mean {}?)", near.join(", ")) },
@@ -177,10 +161,33 @@ impl Config {
     }
 
     pub const KEYS: &'static [&'static str] = &[
-        "discount", "action_repeat", "iterations", "num_samples", "num_elites", "mixture_coef", "min_std",
-        "temperature", "momentum", "horizon", "batch_size", "lr", "consistency_coef", "reward_coef", "value_coef",
-        "rho", "grad_clip_norm", "std_schedule", "horizon_schedule", "per_alpha", "per_beta", "seed_steps",
-        "update_freq", "tau", "enc_dim", "mlp_dim", "latent_dim",
+        "discount",
+        "action_repeat",
+        "iterations",
+        "num_samples",
+        "num_elites",
+        "mixture_coef",
+        "min_std",
+        "temperature",
+        "momentum",
+        "horizon",
+        "batch_size",
+        "lr",
+        "consistency_coef",
+        "reward_coef",
+        "value_coef",
+        "rho",
+        "grad_clip_norm",
+        "std_schedule",
+        "horizon_schedule",
+        "per_alpha",
+        "per_beta",
+        "seed_steps",
+        "update_freq",
+        "tau",
+        "enc_dim",
+        "mlp_dim",
+        "latent_dim",
     ];
 
     /// Reject combinations the algorithm cannot run with.
@@ -209,15 +216,33 @@ impl Config {
     pub fn entries(&self) -> Vec<(&'static str, String)> {
         let s = |l: &Linear| format!("{},{},{}", l.start, l.end, l.duration);
         let values = [
-            self.discount.to_string(), self.action_repeat.to_string(), self.iterations.to_string(),
-            self.num_samples.to_string(), self.num_elites.to_string(), self.mixture_coef.to_string(),
-            self.min_std.to_string(), self.temperature.to_string(), self.momentum.to_string(),
-            self.horizon.to_string(), self.batch_size.to_string(), self.lr.to_string(),
-            self.consistency_coef.to_string(), self.reward_coef.to_string(), self.value_coef.to_string(),
-            self.rho.to_string(), self.grad_clip_norm.to_string(), s(&self.std_schedule),
-            s(&self.horizon_schedule), self.per_alpha.to_string(), self.per_beta.to_string(),
-            self.seed_steps.to_string(), self.update_freq.to_string(), self.tau.to_string(),
-            self.enc_dim.to_string(), self.mlp_dim.to_string(), self.latent_dim.to_string(),
+            self.discount.to_string(),
+            self.action_repeat.to_string(),
+            self.iterations.to_string(),
+            self.num_samples.to_string(),
+            self.num_elites.to_string(),
+            self.mixture_coef.to_string(),
+            self.min_std.to_string(),
+            self.temperature.to_string(),
+            self.momentum.to_string(),
+            self.horizon.to_string(),
+            self.batch_size.to_string(),
+            self.lr.to_string(),
+            self.consistency_coef.to_string(),
+            self.reward_coef.to_string(),
+            self.value_coef.to_string(),
+            self.rho.to_string(),
+            self.grad_clip_norm.to_string(),
+            s(&self.std_schedule),
+            s(&self.horizon_schedule),
+            self.per_alpha.to_string(),
+            self.per_beta.to_string(),
+            self.seed_steps.to_string(),
+            self.update_freq.to_string(),
+            self.tau.to_string(),
+            self.enc_dim.to_string(),
+            self.mlp_dim.to_string(),
+            self.latent_dim.to_string(),
         ];
         Self::KEYS.iter().copied().zip(values).collect()
     }
@@ -245,13 +270,11 @@ mod tests {
 
     #[test]
     fn per_domain_defaults_follow_the_reference() {
-        assert_eq!(Config::for_dmc_domain("cartpole").action_repeat, 8);
-        assert_eq!(Config::for_dmc_domain("walker").action_repeat, 2);
-        assert_eq!(Config::for_dmc_domain("cheetah").action_repeat, 4);
+        assert_eq!(Config::for_dmc_domain("cartpole"), Config::default());
         let dog = Config::for_dmc_domain("dog");
         assert_eq!((dog.iterations, dog.latent_dim, dog.batch_size, dog.lr), (8, 100, 2048, 3e-4));
         let humanoid = Config::for_dmc_domain("humanoid");
-        assert_eq!((humanoid.iterations, humanoid.latent_dim, humanoid.action_repeat), (12, 100, 2));
+        assert_eq!((humanoid.iterations, humanoid.latent_dim), (12, 100));
         assert_eq!(Config::default().num_pi_trajs(), 25);
     }
 

@@ -3,6 +3,7 @@
 //! ([`replay`]), the update ([`agent`]) and the hyperparameters ([`config`]).
 //! tch only: no Python, so every piece is testable in milliseconds.
 
+pub mod adam;
 pub mod agent;
 pub mod config;
 pub mod model;
@@ -18,6 +19,8 @@ pub use replay::{Batch, Episode, Replay};
 pub enum TdmpcError {
     #[error("config: {0}")]
     Config(String),
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
     #[error(transparent)]
     Torch(#[from] tch::TchError),
 }

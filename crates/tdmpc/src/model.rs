@@ -60,10 +60,11 @@ impl Told {
         let (latent, za) = (cfg.latent_dim, cfg.latent_dim + action_dim);
         let encoder = path / "h";
         Told {
-            h: nn::seq()
-                .add(linear(&encoder / "0", obs_dim, cfg.enc_dim))
-                .add_fn(Tensor::elu)
-                .add(linear(&encoder / "1", cfg.enc_dim, latent)),
+            h: nn::seq().add(linear(&encoder / "0", obs_dim, cfg.enc_dim)).add_fn(Tensor::elu).add(linear(
+                &encoder / "1",
+                cfg.enc_dim,
+                latent,
+            )),
             d: mlp(&(path / "d"), za, cfg.mlp_dim, latent, false),
             r: mlp(&(path / "r"), za, cfg.mlp_dim, 1, true),
             q1: q_head(&(path / "q1"), za, cfg.mlp_dim),

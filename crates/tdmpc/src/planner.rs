@@ -18,7 +18,9 @@ pub trait WorldModel {
     fn terminal_value(&self, z: &Tensor) -> Tensor;
 }
 
-/// TOLD and pi as the planner sees them.
+/// TOLD and pi as the planner sees them. Latents stay in the model's precision (the kind of
+/// `z`); actions, rewards and values cross this boundary as f32, so the planner's statistics
+/// are f32 whatever the model computes in.
 #[derive(Debug, Clone, Copy)]
 pub struct Learned<'a> {
     pub model: &'a Told,
@@ -31,13 +33,15 @@ impl WorldModel for Learned<'_> {
         self.policy.action_dim()
     }
     fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
-        self.model.next(z, a)
+        let (next, reward) = self.model.next(z, &a.to_kind(z.kind()));
+        (next, reward.to_kind(Kind::Float))
     }
     fn policy(&self, z: &Tensor) -> Tensor {
-        self.policy.act(z, self.min_std)
+        self.policy.act(z, self.min_std).to_kind(Kind::Float)
     }
     fn terminal_value(&self, z: &Tensor) -> Tensor {
-        self.model.min_q(z, &self.policy(z))
+        let a = self.policy.act(z, self.min_std);
+        self.model.min_q(z, &a).to_kind(Kind::Float)
     }
 }
 
@@ -92,7 +96,7 @@ pub fn estimate_value(model: &impl WorldModel, discount: f64, z: &Tensor, action
     let mut weight = 1.0;
     for t in 0..horizon {
         let (next, reward) = model.next(&z, &actions.get(t));
-        g = g + reward * weight;
+        g += reward * weight;
         weight *= discount;
         z = next;
     }

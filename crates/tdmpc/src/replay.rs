@@ -101,12 +101,19 @@ impl Replay {
     pub fn push(&mut self, episode: &Episode) {
         let t = episode.len() as i64;
         let (obs_dim, act_dim) = (self.obs.size()[1], self.action.size()[1]);
-        let slots = Tensor::arange_start(self.cursor, self.cursor + t + 1, (Kind::Int64, Device::Cpu))
-            .remainder(self.capacity);
+        let slots =
+            Tensor::arange_start(self.cursor, self.cursor + t + 1, (Kind::Int64, Device::Cpu)).remainder(self.capacity);
         let obs = Tensor::from_slice(&episode.obs).reshape([t + 1, obs_dim]);
         // The last slot has no action or reward of its own.
-        let actions = Tensor::cat(&[Tensor::from_slice(&episode.actions).reshape([t, act_dim]), Tensor::zeros([1, act_dim], (Kind::Float, Device::Cpu))], 0);
-        let rewards = Tensor::cat(&[Tensor::from_slice(&episode.rewards), Tensor::zeros([1], (Kind::Float, Device::Cpu))], 0);
+        let actions = Tensor::cat(
+            &[
+                Tensor::from_slice(&episode.actions).reshape([t, act_dim]),
+                Tensor::zeros([1, act_dim], (Kind::Float, Device::Cpu)),
+            ],
+            0,
+        );
+        let rewards =
+            Tensor::cat(&[Tensor::from_slice(&episode.rewards), Tensor::zeros([1], (Kind::Float, Device::Cpu))], 0);
         let terminal = Tensor::zeros([t + 1], (Kind::Float, Device::Cpu));
         if episode.terminated {
             // Marks the transition into o_T, stored with slot T - 1.
@@ -243,7 +250,11 @@ mod tests {
                 assert_eq!(batch.reward.get(t).get(b).double_value(&[0]) as f32, start + t as f32);
                 let terminal = batch.terminal.get(t).get(b).double_value(&[0]);
                 let into_last = episode == 2.0 && start + t as f32 == 11.0;
-                assert_eq!(terminal, if into_last { 1.0 } else { 0.0 }, "only the step into o_T of a terminated episode");
+                assert_eq!(
+                    terminal,
+                    if into_last { 1.0 } else { 0.0 },
+                    "only the step into o_T of a terminated episode"
+                );
             }
             saw_reset |= start == 0.0;
             saw_last |= episode == 2.0 && start == 7.0;
