@@ -66,6 +66,25 @@ enum Command {
         #[arg(long, default_value = "train")]
         suite: String,
     },
+    /// Time planning and updates at the default config; write a CSV of the medians.
+    Perf {
+        /// Tasks whose observation and action dimensions to use.
+        #[arg(long = "task", default_values_t = ["dmc:cartpole-swingup".to_string(), "dmc:walker-walk".to_string()])]
+        tasks: Vec<String>,
+        #[arg(long, value_delimiter = ',', default_values_t = [1usize, 2])]
+        threads: Vec<usize>,
+        #[arg(long, value_delimiter = ',', value_parser = parse_precision, default_value = "fp32,bf16")]
+        precision: Vec<tdmpc::Precision>,
+        /// Timed repetitions per measurement (the median is reported).
+        #[arg(long, default_value_t = 15)]
+        reps: usize,
+        #[arg(long, default_value = "results/perf/perf.csv")]
+        out: PathBuf,
+    },
+}
+
+fn parse_precision(text: &str) -> Result<tdmpc::Precision, String> {
+    tdmpc::Precision::parse(text).ok_or_else(|| format!("{text:?} is not a precision: use fp32, bf16 or auto"))
 }
 
 fn parse_key_value(text: &str) -> Result<(String, String), String> {
@@ -121,6 +140,28 @@ fn run(cli: Cli) -> Result<()> {
                 started.elapsed().as_secs_f64(),
                 args.out.display()
             );
+            Ok(())
+        }
+        Command::Perf { tasks, threads, precision, reps, out } => {
+            gym::python::init(cli.venv.as_deref())?;
+            let mut text = format!("{}\n", suite::perf::HEADER);
+            println!("{}", suite::perf::HEADER);
+            for task in &tasks {
+                let env = gym::PyEnv::make(&task.parse()?, 0)?;
+                let (obs_dim, action_dim) = (env.observation_space().flat_dim(), env.action_space().flat_dim());
+                for &p in &precision {
+                    for &t in &threads {
+                        let row = suite::perf::measure(task, obs_dim, action_dim, p, t.max(1), reps.max(1))?;
+                        println!("{}", row.csv());
+                        text.push_str(&row.csv());
+                        text.push('\n');
+                    }
+                }
+            }
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            }
+            suite::run_dir::write_atomic(&out, text.as_bytes())?;
             Ok(())
         }
         Command::EnvCheck { task, seed, action_repeat } => {

@@ -2,6 +2,7 @@
 //! manifest, checkpoints), the evaluation protocol shared by all algorithms, and the
 //! training loops. Suites, executors and reports build on these.
 
+pub mod perf;
 pub mod protocol;
 pub mod run_dir;
 pub mod tdmpc_run;

@@ -114,7 +114,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     }
     let mut run = RunDir::open(&args.out, id, resuming.then_some((progress.eval_rows, progress.train_rows)))?;
     let mut manifest = manifest;
-    manifest["started"] = json!(now());
+    manifest["started_unix_s"] = json!(unix_seconds());
     run.write_manifest(&manifest)?;
 
     let bar = progress_bar(args, progress.agent_step * repeat);
@@ -125,7 +125,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
         let env_step = progress.agent_step * repeat;
         if env_step >= progress.evals_done * args.eval_every || progress.agent_step >= total_agent_steps {
             let mean = evaluate(
-                &agent,
+                &mut agent,
                 &mut eval_env,
                 args,
                 &mut run,
@@ -149,7 +149,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
             save_checkpoint(&checkpoint_path, &agent, &replay, &progress)?;
             tch::manual_seed(protocol::rng_seed(args.seed, progress.evals_done));
         }
-        let (episode, ret) = collect_episode(&agent, &mut env, &cfg, args.seed, &mut progress, total_agent_steps)?;
+        let (episode, ret) = collect_episode(&mut agent, &mut env, &cfg, args.seed, &mut progress, total_agent_steps)?;
         replay.push(&episode);
         let updates = if progress.agent_step >= cfg.seed_steps as u64 && replay.can_sample() {
             // Seeding ends with seed_steps updates at once, then one per agent step.
@@ -174,7 +174,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
         bar.set_position(progress.agent_step * repeat);
     };
     bar.finish();
-    manifest["finished"] = json!(now());
+    manifest["finished_unix_s"] = json!(unix_seconds());
     manifest["wall_s"] = json!(wall_at_start + clock.elapsed().as_secs_f64());
     run.write_manifest(&manifest)?;
     run.mark_done()?;
@@ -184,7 +184,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
 /// One training episode: uniform random actions until seed_steps, then the planner with
 /// exploration noise. The reset observation is o_0 of the stored episode.
 fn collect_episode(
-    agent: &TdMpc,
+    agent: &mut TdMpc,
     env: &mut impl Env,
     cfg: &Config,
     seed: u64,
@@ -221,7 +221,7 @@ fn collect_episode(
 
 /// `eval_episodes` episodes with the planner and no noise; one eval.csv row each.
 fn evaluate(
-    agent: &TdMpc,
+    agent: &mut TdMpc,
     env: &mut impl Env,
     args: &TrainArgs,
     run: &mut RunDir,
@@ -328,7 +328,10 @@ fn manifest(args: &TrainArgs, cfg: &Config) -> Result<serde_json::Value> {
         "versions": versions,
         "host": std::fs::read_to_string("/etc/hostname").unwrap_or_default().trim(),
         "threads": args.threads,
-        "precision": "fp32",
+        "precision": {
+            "planning": kind_name(cfg.precision.resolve(Device::Cpu)),
+            "update": kind_name(cfg.update_precision.resolve(Device::Cpu)),
+        },
         "device": "cpu",
     }))
 }
@@ -406,9 +409,12 @@ fn progress_bar(args: &TrainArgs, position: u64) -> ProgressBar {
     bar
 }
 
-fn now() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    format!("{secs}")
+fn kind_name(kind: Kind) -> &'static str {
+    if kind == Kind::BFloat16 { "bf16" } else { "fp32" }
+}
+
+fn unix_seconds() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0)
 }
 
 #[cfg(test)]
@@ -424,7 +430,7 @@ mod tests {
             TdMpc::new(2, 1, Config { enc_dim: 8, mlp_dim: 8, latent_dim: 4, ..cfg.clone() }, Device::Cpu).unwrap();
         let mut env = ActionRepeat::new(LineWalk::new(0.0, 100.0, 12), 3).unwrap();
         let mut progress = Progress::default();
-        let (episode, ret) = collect_episode(&agent, &mut env, &cfg, 7, &mut progress, 1_000).unwrap();
+        let (episode, ret) = collect_episode(&mut agent, &mut env, &cfg, 7, &mut progress, 1_000).unwrap();
         let (reset_obs, _) = env.reset(protocol::train_episode_seed(7, 0)).unwrap();
         assert_eq!(&episode.obs[..2], &reset_obs[..], "o_0 is the reset observation");
         assert_eq!(episode.len(), 4, "12 inner steps at action repeat 3");
@@ -444,7 +450,7 @@ mod tests {
             TdMpc::new(2, 1, Config { enc_dim: 8, mlp_dim: 8, latent_dim: 4, ..cfg.clone() }, Device::Cpu).unwrap();
         let mut env = LineWalk::new(0.0, 100.0, 50);
         let mut progress = Progress { agent_step: 95, ..Progress::default() };
-        let (episode, _) = collect_episode(&agent, &mut env, &cfg, 1, &mut progress, 100).unwrap();
+        let (episode, _) = collect_episode(&mut agent, &mut env, &cfg, 1, &mut progress, 100).unwrap();
         assert_eq!((episode.len(), progress.agent_step), (5, 100));
     }
 }

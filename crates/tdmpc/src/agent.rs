@@ -33,6 +33,13 @@ pub struct TdMpc {
     model_opt: Adam,
     pi_opt: Adam,
     updates: usize,
+    /// The kinds matrix products run in when planning and when updating (Config::precision
+    /// and Config::update_precision, resolved for the device).
+    plan_kind: Kind,
+    update_kind: Kind,
+    /// A detached copy of TOLD and pi in `plan_kind`, made after the last update; None when
+    /// stale or when planning in f32 (planning then uses the live model).
+    planning_copy: Option<(Told, Policy)>,
 }
 
 impl TdMpc {
@@ -49,7 +56,23 @@ impl TdMpc {
         let policy = Policy::new(&pi_vs.root(), action_dim, &cfg);
         let model_opt = Adam::new(&model_vs, cfg.lr);
         let pi_opt = Adam::new(&pi_vs, cfg.lr);
-        Ok(TdMpc { cfg, device, model_vs, model, target_vs, target, pi_vs, policy, model_opt, pi_opt, updates: 0 })
+        let (plan_kind, update_kind) = (cfg.precision.resolve(device), cfg.update_precision.resolve(device));
+        Ok(TdMpc {
+            cfg,
+            device,
+            model_vs,
+            model,
+            target_vs,
+            target,
+            pi_vs,
+            policy,
+            model_opt,
+            pi_opt,
+            updates: 0,
+            plan_kind,
+            update_kind,
+            planning_copy: None,
+        })
     }
 
     pub fn device(&self) -> Device {
@@ -66,21 +89,35 @@ impl TdMpc {
 
     /// Plan actions for a batch of observations [E, obs] at training step `step`
     /// (agent steps); `explore` adds the planner's exploration noise.
-    pub fn act(&self, obs: &Tensor, state: &mut PlanState, step: usize, explore: bool) -> Plan {
+    pub fn act(&mut self, obs: &Tensor, state: &mut PlanState, step: usize, explore: bool) -> Plan {
         let _guard = tch::no_grad_guard();
-        let z = self.model.encode(&obs.to_device(self.device));
+        if self.plan_kind != Kind::Float && self.planning_copy.is_none() {
+            self.planning_copy = Some((self.model.cast(self.plan_kind), self.policy.cast(self.plan_kind)));
+        }
+        let (model, policy) = match &self.planning_copy {
+            Some((model, policy)) => (model, policy),
+            None => (&self.model, &self.policy),
+        };
+        let z = model.encode(&obs.to_device(self.device).to_kind(self.plan_kind));
         let params = PlanParams::at_step(&self.cfg, step, explore);
-        let learned = Learned { model: &self.model, policy: &self.policy, min_std: self.cfg.min_std };
-        planner::plan(&learned, &self.cfg, &z, state, params)
+        planner::plan(&Learned { model, policy, min_std: self.cfg.min_std }, &self.cfg, &z, state, params)
+    }
+
+    /// The kinds matrix products run in: (planning, updates).
+    pub fn kinds(&self) -> (Kind, Kind) {
+        (self.plan_kind, self.update_kind)
     }
 
     /// One gradient update of the model and the policy from a batch of replayed sequences.
     pub fn update(&mut self, replay: &mut Replay) -> UpdateStats {
+        self.planning_copy = None;
         let cfg = &self.cfg;
         let batch = replay.sample(cfg.batch_size);
         let to = |t: &Tensor| t.to_device(self.device);
-        let (obs, action, reward, terminal) =
-            (to(&batch.obs), to(&batch.action), to(&batch.reward), to(&batch.terminal));
+        let (reward, terminal) = (to(&batch.reward), to(&batch.terminal));
+        // Products run in the update kind; losses are taken in f32.
+        let (obs, action) = (to(&batch.obs).to_kind(self.update_kind), to(&batch.action).to_kind(self.update_kind));
+        let float = |t: Tensor| t.to_kind(Kind::Float);
         let horizon = cfg.horizon as i64;
 
         let mut z = self.model.encode(&obs.get(0));
@@ -90,19 +127,21 @@ impl TdMpc {
         for t in 0..horizon {
             let a = action.get(t);
             let (q1, q2) = self.model.q(&z, &a);
+            let (q1, q2) = (float(q1), float(q2));
             let (next_z, reward_hat) = self.model.next(&z, &a);
             let (target_z, td_target) = tch::no_grad(|| {
                 let next_obs = obs.get(t + 1);
                 let online_next = self.model.encode(&next_obs);
-                let next_q = self.target.min_q(&online_next, &self.policy.act(&online_next, cfg.min_std));
+                let next_q = float(self.target.min_q(&online_next, &self.policy.act(&online_next, cfg.min_std)));
                 // No bootstrap through a true terminal state; truncations bootstrap.
                 let bootstrap = (1.0 - terminal.get(t)) * cfg.discount;
-                (self.target.encode(&next_obs), reward.get(t) + bootstrap * next_q)
+                (float(self.target.encode(&next_obs)), reward.get(t) + bootstrap * next_q)
             });
             z = next_z;
             zs.push(z.detach());
             let rho = cfg.rho.powi(t as i32);
-            consistency += mse_rows(&z, &target_z) * rho;
+            let reward_hat = float(reward_hat);
+            consistency += mse_rows(&float(z.shallow_clone()), &target_z) * rho;
             reward_loss += (reward_hat - reward.get(t)).square() * rho;
             value_loss += ((&q1 - &td_target).square() + (&q2 - &td_target).square()) * rho;
             priority += ((&q1 - &td_target).abs() + (&q2 - &td_target).abs()) * rho;
@@ -132,20 +171,27 @@ impl TdMpc {
         }
     }
 
-    /// Policy loss: sum_t rho^t mean(-min Q(z_t, pi(z_t))) over the detached latents. Only
-    /// pi's optimiser steps, so Q's parameters do not move (their stray gradients are zeroed
-    /// before the next model update).
+    /// Policy loss: sum_t rho^t mean(-min Q(z_t, pi(z_t))) over the detached latents. Q's
+    /// parameters take no gradient here (the reference's track_q_grad(False)) and only pi's
+    /// optimiser steps, so Q does not move.
     fn update_pi(&mut self, zs: &[Tensor]) -> f64 {
+        let q_params = self.model.q_parameters();
+        for p in &q_params {
+            let _ = p.set_requires_grad(false);
+        }
         let cfg = &self.cfg;
         let mut loss = Tensor::zeros([], (Kind::Float, self.device));
         for (t, z) in zs.iter().enumerate() {
             let q = self.model.min_q(z, &self.policy.act(z, cfg.min_std));
-            loss -= q.mean(Kind::Float) * cfg.rho.powi(t as i32);
+            loss -= q.to_kind(Kind::Float).mean(Kind::Float) * cfg.rho.powi(t as i32);
         }
         self.pi_opt.zero_grad();
         loss.backward();
         clip_grad_norm(&self.pi_opt.parameters(), cfg.grad_clip_norm);
         self.pi_opt.step();
+        for p in &q_params {
+            let _ = p.set_requires_grad(true);
+        }
         loss.double_value(&[])
     }
 

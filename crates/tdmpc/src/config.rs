@@ -35,6 +35,55 @@ pub struct Config {
     pub enc_dim: i64,
     pub mlp_dim: i64,
     pub latent_dim: i64,
+    /// Products in planning (acting and evaluation).
+    pub precision: Precision,
+    /// Products in the update's forward and backward passes.
+    pub update_precision: Precision,
+}
+
+/// The precision of matrix products. Master weights, optimiser state, losses and planner
+/// statistics stay f32 in every mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    Fp32,
+    Bf16,
+    /// bf16 where the hardware has fast bf16 products (AMX or AVX512-BF16 on CPU, CUDA), else fp32.
+    Auto,
+}
+
+impl Precision {
+    pub fn parse(text: &str) -> Option<Self> {
+        match text.trim() {
+            "fp32" => Some(Precision::Fp32),
+            "bf16" => Some(Precision::Bf16),
+            "auto" => Some(Precision::Auto),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+            Precision::Auto => "auto",
+        }
+    }
+
+    /// The kind products run in on `device`.
+    pub fn resolve(self, device: tch::Device) -> tch::Kind {
+        let fast_bf16 = match device {
+            tch::Device::Cpu => std::fs::read_to_string("/proc/cpuinfo")
+                .map(|info| info.contains(" amx_bf16") || info.contains(" avx512_bf16"))
+                .unwrap_or(false),
+            _ => true,
+        };
+        match self {
+            Precision::Fp32 => tch::Kind::Float,
+            Precision::Bf16 => tch::Kind::BFloat16,
+            Precision::Auto if fast_bf16 => tch::Kind::BFloat16,
+            Precision::Auto => tch::Kind::Float,
+        }
+    }
 }
 
 /// A linear schedule from `start` to `end` over `duration` agent steps, then flat.
@@ -82,6 +131,8 @@ impl Default for Config {
             enc_dim: 256,
             mlp_dim: 512,
             latent_dim: 50,
+            precision: Precision::Fp32,
+            update_precision: Precision::Fp32,
         }
     }
 }
@@ -148,6 +199,10 @@ impl Config {
             "enc_dim" => self.enc_dim = count()? as i64,
             "mlp_dim" => self.mlp_dim = count()? as i64,
             "latent_dim" => self.latent_dim = count()? as i64,
+            "precision" => self.precision = Precision::parse(value).ok_or_else(|| bad("fp32, bf16 or auto"))?,
+            "update_precision" => {
+                self.update_precision = Precision::parse(value).ok_or_else(|| bad("fp32, bf16 or auto"))?
+            }
             _ => {
                 let near: Vec<&str> = Self::KEYS.iter().copied().filter(|k| strsim_like(k, key)).collect();
                 return Err(TdmpcError::Config(format!(
@@ -188,6 +243,8 @@ impl Config {
         "enc_dim",
         "mlp_dim",
         "latent_dim",
+        "precision",
+        "update_precision",
     ];
 
     /// Reject combinations the algorithm cannot run with.
@@ -243,6 +300,8 @@ impl Config {
             self.enc_dim.to_string(),
             self.mlp_dim.to_string(),
             self.latent_dim.to_string(),
+            self.precision.name().to_string(),
+            self.update_precision.name().to_string(),
         ];
         Self::KEYS.iter().copied().zip(values).collect()
     }

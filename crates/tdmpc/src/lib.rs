@@ -6,12 +6,13 @@
 pub mod adam;
 pub mod agent;
 pub mod config;
+pub mod flops;
 pub mod model;
 pub mod planner;
 pub mod replay;
 
 pub use agent::{TdMpc, UpdateStats};
-pub use config::{Config, Linear};
+pub use config::{Config, Linear, Precision};
 pub use planner::{Plan, PlanParams, PlanState, WorldModel};
 pub use replay::{Batch, Episode, Replay};
 

@@ -1,0 +1,107 @@
+//! `tdmpc-bench perf`: median time per plan, per update and per agent step at the default
+//! (reference) config, the FLOPs each does, and this machine's matrix-product peak measured
+//! in the same run, for each precision and thread count.
+
+use std::time::Instant;
+
+use tch::{Device, Kind, Tensor};
+use tdmpc::{Config, Episode, PlanState, Precision, Replay, TdMpc, flops};
+
+use crate::Result;
+
+pub const HEADER: &str =
+    "task,precision,threads,plan_ms,update_ms,agent_step_ms,gflop_per_step,achieved_gflops,peak_gflops";
+
+/// One measured configuration.
+#[derive(Debug, Clone)]
+pub struct PerfRow {
+    pub task: String,
+    pub precision: Precision,
+    pub threads: usize,
+    pub plan_ms: f64,
+    pub update_ms: f64,
+    pub gflop_per_step: f64,
+    pub peak_gflops: f64,
+}
+
+impl PerfRow {
+    pub fn agent_step_ms(&self) -> f64 {
+        self.plan_ms + self.update_ms
+    }
+
+    pub fn csv(&self) -> String {
+        format!(
+            "{},{},{},{:.2},{:.2},{:.2},{:.3},{:.1},{:.1}",
+            self.task,
+            self.precision.name(),
+            self.threads,
+            self.plan_ms,
+            self.update_ms,
+            self.agent_step_ms(),
+            self.gflop_per_step,
+            self.gflop_per_step / self.agent_step_ms() * 1e3,
+            self.peak_gflops
+        )
+    }
+}
+
+fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    f(); // warm-up: allocations, oneDNN kernel selection
+    let mut times: Vec<f64> = (0..reps)
+        .map(|_| {
+            let start = Instant::now();
+            f();
+            start.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[reps / 2]
+}
+
+/// The matrix-product rate at planning sizes (10 envs x 537 trajectories, 512 wide) in `kind`.
+pub fn peak_gflops(kind: Kind, reps: usize) -> f64 {
+    let x = Tensor::rand([5370, 512], (kind, Device::Cpu));
+    let w = Tensor::rand([512, 512], (kind, Device::Cpu));
+    let ms = median_ms(reps, || {
+        let _ = x.matmul(&w);
+    });
+    2.0 * 5370.0 * 512.0 * 512.0 / ms / 1e6
+}
+
+/// Measure the default config on a task with these dimensions.
+pub fn measure(task: &str, obs_dim: usize, action_dim: usize, precision: Precision, threads: usize, reps: usize) -> Result<PerfRow> {
+    tch::set_num_threads(threads as i32);
+    tch::manual_seed(0);
+    let cfg = Config { precision, update_precision: precision, ..Config::default() };
+    let mut agent = TdMpc::new(obs_dim, action_dim, cfg.clone(), Device::Cpu)?;
+    let mut replay = Replay::new(20_000, obs_dim, action_dim, cfg.horizon, cfg.per_alpha, cfg.per_beta);
+    for _ in 0..20 {
+        let t = 125;
+        replay.push(&Episode {
+            obs: Vec::try_from(Tensor::randn([(t + 1) * obs_dim as i64], (Kind::Float, Device::Cpu)))?,
+            actions: Vec::try_from(Tensor::rand([t * action_dim as i64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0)?,
+            rewards: Vec::try_from(Tensor::rand([t], (Kind::Float, Device::Cpu)))?,
+            terminated: false,
+        });
+    }
+    let obs = Tensor::randn([1, obs_dim as i64], (Kind::Float, Device::Cpu));
+    // Past both schedules: the full horizon, as for most of a run.
+    let step = cfg.horizon_schedule.duration.max(cfg.std_schedule.duration) + 1;
+    let mut state = PlanState::default();
+    let update_ms = median_ms(reps, || {
+        agent.update(&mut replay);
+    });
+    let plan_ms = median_ms(reps, || {
+        agent.act(&obs, &mut state, step, true);
+    });
+    let gflop = (flops::plan(&cfg, obs_dim, action_dim, cfg.horizon) + flops::update(&cfg, obs_dim, action_dim)) / 1e9;
+    Ok(PerfRow {
+        task: task.to_string(),
+        precision,
+        threads,
+        plan_ms,
+        update_ms,
+        gflop_per_step: gflop,
+        peak_gflops: peak_gflops(agent.kinds().0, reps),
+    })
+}
