@@ -41,7 +41,7 @@ enum Command {
     Train {
         #[arg(long)]
         task: String,
-        /// The algorithm: tdmpc.
+        /// The algorithm: tdmpc or sac.
         #[arg(long, default_value = "tdmpc")]
         algo: String,
         #[arg(long, default_value_t = 1)]
@@ -116,14 +116,12 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Train { task, algo, seed, env_steps, out, eval_every, eval_episodes, set, threads, suite } => {
             let task: TaskId = task.parse()?;
-            if algo != "tdmpc" {
-                bail!("unknown --algo {algo:?}: this build trains tdmpc (SAC baselines are the next issue)");
-            }
+            let algo = suite::Algo::parse(&algo)?;
             if eval_every == 0 || eval_episodes == 0 {
                 bail!("--eval-every and --eval-episodes must be at least 1");
             }
             gym::python::init(cli.venv.as_deref())?;
-            let mut args = suite::tdmpc_run::TrainArgs::new(task, seed, env_steps, out);
+            let mut args = suite::TrainArgs::new(algo, task, seed, env_steps, out);
             args.eval_every = eval_every;
             args.eval_episodes = eval_episodes;
             args.overrides = set;
@@ -132,7 +130,7 @@ fn run(cli: Cli) -> Result<()> {
                 args.threads = threads.max(1);
             }
             let started = Instant::now();
-            let mean = suite::tdmpc_run::train(&args)?;
+            let mean = suite::train(&args)?;
             println!(
                 "{} seed {}: final eval return {mean:.1} ({:.0} s); results in {}",
                 args.task,

@@ -128,3 +128,85 @@ fn tempdir(name: &str) -> std::path::PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     dir
 }
+
+fn sac(out: &Path, env_steps: u64, eval_every: u64, extra: &[&str]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_tdmpc-bench"));
+    cmd.args(["train", "--algo", "sac", "--task", "gym:Pendulum-v1", "--seed", "3", "--threads", "1"])
+        .args(["--env-steps", &env_steps.to_string(), "--eval-every", &eval_every.to_string()])
+        .args(["--eval-episodes", "2", "--out"])
+        .arg(out)
+        .args(extra);
+    cmd
+}
+
+/// The columns that say when and on what an evaluation ran (not what it scored).
+fn schedule(rows: &[Vec<String>]) -> Vec<Vec<String>> {
+    rows.iter().map(|r| [&r[..2], &r[5..8], &r[10..11]].concat()).collect()
+}
+
+#[test]
+fn sac_runs_on_the_same_protocol_and_schema_as_tdmpc() {
+    let (sac_dir, tdmpc_dir) = (tempdir("sac"), tempdir("sac-vs-tdmpc"));
+    let out = sac(&sac_dir, 1000, 400, &["--set", "learning_starts=200"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let status = train(&tdmpc_dir, 1000, 400, 2, &["--set", "seed_steps=200"]).stdout(Stdio::null()).status().unwrap();
+    assert!(status.success());
+    for file in ["eval.csv", "train.csv"] {
+        let (s, t) = (csv(&sac_dir.join(file)), csv(&tdmpc_dir.join(file)));
+        assert_eq!(s[0], t[0], "{file}: one header for both algorithms");
+    }
+    let (s, t) = (csv(&sac_dir.join("eval.csv")), csv(&tdmpc_dir.join("eval.csv")));
+    assert_eq!(schedule(&s), schedule(&t), "the same evaluation steps, episodes and lengths");
+    assert_eq!(s.len(), 1 + 4 * 2, "evaluations at 0, 400, 800 and 1000");
+    assert!(s[1..].iter().all(|r| r[3] == "sac" && r[8].parse::<f64>().unwrap().is_finite()));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(sac_dir.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["algo"], "sac");
+    assert_eq!(manifest["config"]["learning_starts"], "200");
+    assert_eq!(manifest["config"]["batch_size"], "256");
+    assert!(manifest["versions"]["stable_baselines3"].is_string());
+    assert!(sac_dir.join("done").exists() && !sac_dir.join("sac_progress.json").exists());
+}
+
+#[test]
+fn a_killed_sac_run_resumes_with_a_complete_eval_csv() {
+    let dir = tempdir("sac-killed");
+    let extra = ["--set", "learning_starts=200"];
+    let mut child = sac(&dir, 1600, 400, &extra).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let start = Instant::now();
+    while !dir.join("sac_progress.json").exists() || csv_rows(&dir.join("eval.csv")) < 1 + 2 * 2 {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before it could be killed");
+        assert!(start.elapsed() < Duration::from_secs(600), "no checkpoint appeared");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let out = sac(&dir, 1600, 400, &extra).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let eval = csv(&dir.join("eval.csv"));
+    let keys: Vec<(String, String)> = eval[1..].iter().map(|r| (r[5].clone(), r[7].clone())).collect();
+    let mut unique = keys.clone();
+    unique.dedup();
+    assert_eq!(keys, unique, "no evaluation row twice");
+    let steps: Vec<&str> = keys.iter().step_by(2).map(|k| k.0.as_str()).collect();
+    assert_eq!(steps, ["0", "400", "800", "1200", "1600"], "every evaluation, once");
+    let train = csv(&dir.join("train.csv"));
+    let episodes: Vec<&String> = train[1..].iter().map(|r| &r[5]).collect();
+    let mut sorted = episodes.clone();
+    sorted.dedup();
+    assert_eq!(episodes, sorted, "no training episode twice");
+}
+
+#[test]
+fn bad_sac_hyperparameters_fail_with_the_near_names() {
+    let dir = tempdir("sac-bad");
+    let out = sac(&dir, 400, 400, &["--set", "learning_rat=1e-3"]).output().unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("SAC has no hyperparameter 'learning_rat'") && stderr.contains("learning_rate"),
+        "{stderr}"
+    );
+    let out = sac(&dir, 400, 400, &["--set", "action_repeat=0"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected a positive integer"));
+}

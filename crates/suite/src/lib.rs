@@ -5,9 +5,12 @@
 pub mod perf;
 pub mod protocol;
 pub mod run_dir;
+pub mod sac_run;
 pub mod tdmpc_run;
+pub mod train;
 
 pub use run_dir::{RunDir, RunId};
+pub use train::{Algo, TrainArgs, train};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SuiteError {

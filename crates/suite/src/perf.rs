@@ -69,7 +69,14 @@ pub fn peak_gflops(kind: Kind, reps: usize) -> f64 {
 }
 
 /// Measure the default config on a task with these dimensions.
-pub fn measure(task: &str, obs_dim: usize, action_dim: usize, precision: Precision, threads: usize, reps: usize) -> Result<PerfRow> {
+pub fn measure(
+    task: &str,
+    obs_dim: usize,
+    action_dim: usize,
+    precision: Precision,
+    threads: usize,
+    reps: usize,
+) -> Result<PerfRow> {
     tch::set_num_threads(threads as i32);
     tch::manual_seed(0);
     let cfg = Config { precision, update_precision: precision, ..Config::default() };

@@ -50,8 +50,9 @@ pub struct TrainRow {
     pub ret: f64,
     pub length: u64,
     pub updates: usize,
-    /// consistency, reward, value, pi, grad norm; None when no update ran.
-    pub losses: Option<[f64; 5]>,
+    /// consistency, reward, value, pi, grad norm; None where the algorithm has no such loss
+    /// or no update ran.
+    pub losses: [Option<f64>; 5],
     pub wall_s: f64,
 }
 
@@ -155,10 +156,7 @@ impl RunDir {
     }
 
     pub fn append_train(&mut self, r: &TrainRow) -> Result<()> {
-        let losses = match r.losses {
-            Some(l) => l.map(|x| x.to_string()).join(","),
-            None => ",,,,".to_string(),
-        };
+        let losses = r.losses.map(|x| x.map(|v| v.to_string()).unwrap_or_default()).join(",");
         let line = format!(
             "{},{},{},{},{},{},{},{losses},{:.3}",
             self.id.prefix(),

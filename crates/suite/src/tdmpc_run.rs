@@ -5,49 +5,17 @@
 //! evaluation, from which the same command resumes.
 
 use std::collections::HashMap;
-use std::io::IsTerminal;
-use std::path::PathBuf;
 use std::time::Instant;
 
 use gym::{Env, Space, TaskId};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 use tch::{Device, Kind, Tensor};
 use tdmpc::{Config, Episode, PlanState, Replay, TdMpc, UpdateStats};
 
-use crate::protocol::{self, EVAL_EPISODES, EVAL_EVERY_ENV_STEPS};
-use crate::run_dir::{EvalRow, RunDir, RunId, TrainRow, read_manifest};
+use crate::protocol;
+use crate::run_dir::{RunDir, RunId, TrainRow};
+use crate::train::{self, TrainArgs, check_same_run, final_mean_return, progress_bar, unix_seconds};
 use crate::{Result, SuiteError};
-
-/// What one `train --algo tdmpc` run is.
-#[derive(Debug, Clone)]
-pub struct TrainArgs {
-    pub suite: String,
-    pub task: TaskId,
-    pub seed: u64,
-    pub env_steps: u64,
-    pub eval_every: u64,
-    pub eval_episodes: usize,
-    pub overrides: Vec<(String, String)>,
-    pub threads: usize,
-    pub out: PathBuf,
-}
-
-impl TrainArgs {
-    pub fn new(task: TaskId, seed: u64, env_steps: u64, out: PathBuf) -> Self {
-        TrainArgs {
-            suite: "train".into(),
-            task,
-            seed,
-            env_steps,
-            eval_every: EVAL_EVERY_ENV_STEPS,
-            eval_episodes: EVAL_EPISODES,
-            overrides: Vec::new(),
-            threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
-            out,
-        }
-    }
-}
 
 /// The reference's defaults for the task, then the overrides in order.
 pub fn resolve_config(task: &TaskId, overrides: &[(String, String)]) -> Result<Config> {
@@ -124,15 +92,16 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     let final_return = loop {
         let env_step = progress.agent_step * repeat;
         if env_step >= progress.evals_done * args.eval_every || progress.agent_step >= total_agent_steps {
-            let mean = evaluate(
-                &mut agent,
-                &mut eval_env,
-                args,
-                &mut run,
-                &progress,
+            let point = protocol::EvalPoint {
+                index: progress.evals_done,
+                agent_step: progress.agent_step,
                 repeat,
-                wall_at_start + clock.elapsed().as_secs_f64(),
-            )?;
+                wall_s: wall_at_start + clock.elapsed().as_secs_f64(),
+            };
+            let mut planner =
+                Planner { agent: &mut agent, state: PlanState::default(), step: progress.agent_step as usize };
+            let mean =
+                protocol::evaluate(&mut planner, &mut eval_env, args.seed, args.eval_episodes, &point, &mut run)?;
             progress.evals_done = env_step / args.eval_every + 1;
             bar.set_message(format!("eval {mean:.1} at {env_step}"));
             if bar.is_hidden() {
@@ -178,6 +147,8 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     manifest["wall_s"] = json!(wall_at_start + clock.elapsed().as_secs_f64());
     run.write_manifest(&manifest)?;
     run.mark_done()?;
+    // A finished run needs no checkpoint; its replay buffer is the bulk of the directory.
+    let _ = std::fs::remove_file(&checkpoint_path);
     Ok(final_return)
 }
 
@@ -219,75 +190,25 @@ fn collect_episode(
     }
 }
 
-/// `eval_episodes` episodes with the planner and no noise; one eval.csv row each.
-fn evaluate(
-    agent: &mut TdMpc,
-    env: &mut impl Env,
-    args: &TrainArgs,
-    run: &mut RunDir,
-    progress: &Progress,
-    repeat: u64,
-    wall_s: f64,
-) -> Result<f64> {
-    let env_step = progress.agent_step * repeat;
-    let mut total = 0.0;
-    for k in 0..args.eval_episodes {
-        let seed = protocol::eval_episode_seed(args.seed, progress.evals_done, k);
-        let (mut obs, _) = env.reset(seed)?;
-        let mut state = PlanState::default();
-        let (mut ret, mut length, mut success) = (0.0, 0u64, None);
-        loop {
-            let plan =
-                agent.act(&Tensor::from_slice(&obs).unsqueeze(0), &mut state, progress.agent_step as usize, false);
-            let step = env.step(&Vec::<f32>::try_from(plan.action.reshape([-1]))?)?;
-            ret += step.reward;
-            length += 1;
-            // Success as Meta-World v3 counts it: the flag was 1 at any step of the episode.
-            if let Some(now) = step.info.success {
-                success = Some(success == Some(true) || now);
-            }
-            if step.done() {
-                break;
-            }
-            obs = step.obs;
-        }
-        total += ret;
-        run.append_eval(&EvalRow {
-            env_step,
-            agent_step: progress.agent_step,
-            episode: k,
-            ret,
-            success,
-            length: length * repeat,
-            wall_s,
-        })?;
+/// The planner without exploration noise, as the evaluation protocol's actor.
+struct Planner<'a> {
+    agent: &'a mut TdMpc,
+    state: PlanState,
+    step: usize,
+}
+
+impl protocol::Actor for Planner<'_> {
+    fn start_episode(&mut self) {
+        self.state.reset();
     }
-    Ok(total / args.eval_episodes as f64)
+
+    fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>> {
+        let plan = self.agent.act(&Tensor::from_slice(obs).unsqueeze(0), &mut self.state, self.step, false);
+        Ok(Vec::<f32>::try_from(plan.action.reshape([-1]))?)
+    }
 }
 
-/// The mean return of the last evaluation recorded in a finished run's eval.csv.
-pub fn final_mean_return(dir: &std::path::Path) -> Result<f64> {
-    let path = dir.join("eval.csv");
-    let text = std::fs::read_to_string(&path).map_err(|source| SuiteError::Io { path: path.clone(), source })?;
-    // Columns: schema,suite,task,algo,seed,env_step,agent_step,episode,return,...
-    let rows: Vec<(u64, f64)> = text
-        .lines()
-        .skip(1)
-        .filter_map(|line| {
-            let cols: Vec<&str> = line.split(',').collect();
-            Some((cols.get(5)?.parse().ok()?, cols.get(8)?.parse().ok()?))
-        })
-        .collect();
-    let last = rows
-        .iter()
-        .map(|r| r.0)
-        .max()
-        .ok_or_else(|| SuiteError::Invalid(format!("{}: no evaluations", path.display())))?;
-    let returns: Vec<f64> = rows.iter().filter(|r| r.0 == last).map(|r| r.1).collect();
-    Ok(returns.iter().sum::<f64>() / returns.len() as f64)
-}
-
-fn mean_stats(stats: impl Iterator<Item = UpdateStats>) -> Option<[f64; 5]> {
+fn mean_stats(stats: impl Iterator<Item = UpdateStats>) -> [Option<f64>; 5] {
     let (mut sum, mut n) = ([0.0; 5], 0usize);
     for s in stats {
         for (acc, x) in sum.iter_mut().zip([s.consistency, s.reward, s.value, s.pi, s.grad_norm]) {
@@ -295,61 +216,7 @@ fn mean_stats(stats: impl Iterator<Item = UpdateStats>) -> Option<[f64; 5]> {
         }
         n += 1;
     }
-    (n > 0).then(|| sum.map(|x| x / n as f64))
-}
-
-fn manifest(args: &TrainArgs, cfg: &Config) -> Result<serde_json::Value> {
-    let config: serde_json::Map<String, serde_json::Value> =
-        cfg.entries().into_iter().map(|(k, v)| (k.to_string(), json!(v))).collect();
-    let versions: serde_json::Map<String, serde_json::Value> = gym::python::package_versions(&[
-        "torch",
-        "mujoco",
-        "dm_control",
-        "metaworld",
-        "gymnasium",
-        "stable_baselines3",
-        "numpy",
-    ])?
-    .into_iter()
-    .map(|(k, v)| (k, json!(v)))
-    .collect();
-    Ok(json!({
-        "schema": crate::run_dir::SCHEMA_VERSION,
-        "suite": args.suite,
-        "task": args.task.to_string(),
-        "algo": "tdmpc",
-        "seed": args.seed,
-        "env_steps": args.env_steps,
-        "eval_every": args.eval_every,
-        "eval_episodes": args.eval_episodes,
-        "config": config,
-        "tdmpc_bench": env!("CARGO_PKG_VERSION"),
-        "git_commit": option_env!("TDMPC_BENCH_GIT_COMMIT").unwrap_or("unknown"),
-        "versions": versions,
-        "host": std::fs::read_to_string("/etc/hostname").unwrap_or_default().trim(),
-        "threads": args.threads,
-        "precision": {
-            "planning": kind_name(cfg.precision.resolve(Device::Cpu)),
-            "update": kind_name(cfg.update_precision.resolve(Device::Cpu)),
-        },
-        "device": "cpu",
-    }))
-}
-
-/// The fields that must match for a checkpoint to be resumed.
-fn check_same_run(dir: &std::path::Path, manifest: &serde_json::Value) -> Result<()> {
-    let Some(old) = read_manifest(dir)? else { return Ok(()) };
-    for key in ["task", "algo", "seed", "env_steps", "eval_every", "eval_episodes", "config", "threads"] {
-        if old[key] != manifest[key] {
-            return Err(SuiteError::Invalid(format!(
-                "{} holds a run with {key} = {}, but this command asks for {}: use another --out, or delete the directory",
-                dir.display(),
-                old[key],
-                manifest[key]
-            )));
-        }
-    }
-    Ok(())
+    sum.map(|x| (n > 0).then(|| x / n as f64))
 }
 
 fn save_checkpoint(path: &std::path::Path, agent: &TdMpc, replay: &Replay, p: &Progress) -> Result<()> {
@@ -396,25 +263,18 @@ fn load_checkpoint(path: &std::path::Path, agent: &mut TdMpc, replay: &mut Repla
     })
 }
 
-fn progress_bar(args: &TrainArgs, position: u64) -> ProgressBar {
-    if !std::io::stderr().is_terminal() {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(args.env_steps).with_position(position);
-    bar.set_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} env steps {per_sec} eta {eta} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_prefix(format!("{} seed {}", args.task, args.seed));
-    bar
+fn manifest(args: &TrainArgs, cfg: &Config) -> Result<serde_json::Value> {
+    let config = cfg.entries().into_iter().map(|(k, v)| (k.to_string(), json!(v))).collect();
+    let mut manifest = train::base_manifest(args, config)?;
+    manifest["precision"] = json!({
+        "planning": kind_name(cfg.precision.resolve(Device::Cpu)),
+        "update": kind_name(cfg.update_precision.resolve(Device::Cpu)),
+    });
+    Ok(manifest)
 }
 
 fn kind_name(kind: Kind) -> &'static str {
     if kind == Kind::BFloat16 { "bf16" } else { "fp32" }
-}
-
-fn unix_seconds() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0)
 }
 
 #[cfg(test)]
@@ -426,7 +286,7 @@ mod tests {
     #[test]
     fn episodes_store_the_reset_observation_and_every_repeated_step() {
         let cfg = Config { seed_steps: 1_000, ..Config::default() };
-        let agent =
+        let mut agent =
             TdMpc::new(2, 1, Config { enc_dim: 8, mlp_dim: 8, latent_dim: 4, ..cfg.clone() }, Device::Cpu).unwrap();
         let mut env = ActionRepeat::new(LineWalk::new(0.0, 100.0, 12), 3).unwrap();
         let mut progress = Progress::default();
@@ -446,7 +306,7 @@ mod tests {
     #[test]
     fn a_budget_that_ends_mid_episode_stops_there() {
         let cfg = Config { seed_steps: 1_000, ..Config::default() };
-        let agent =
+        let mut agent =
             TdMpc::new(2, 1, Config { enc_dim: 8, mlp_dim: 8, latent_dim: 4, ..cfg.clone() }, Device::Cpu).unwrap();
         let mut env = LineWalk::new(0.0, 100.0, 50);
         let mut progress = Progress { agent_step: 95, ..Progress::default() };

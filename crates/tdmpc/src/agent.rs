@@ -120,29 +120,34 @@ impl TdMpc {
         let float = |t: Tensor| t.to_kind(Kind::Float);
         let horizon = cfg.horizon as i64;
 
+        let batch_size = cfg.batch_size as i64;
+        // The targets depend only on the observed sequence, so all H steps are computed in
+        // one batch: the latent targets from the target encoder, and the TD targets
+        // r_t + gamma * min Q_target(h(o_t+1), pi(h(o_t+1))), with no bootstrap through a true
+        // terminal state (truncations bootstrap).
+        let (target_zs, td_targets) = tch::no_grad(|| {
+            let next_obs = obs.narrow(0, 1, horizon).reshape([horizon * batch_size, -1]);
+            let online_next = self.model.encode(&next_obs);
+            let next_q = float(self.target.min_q(&online_next, &self.policy.act(&online_next, cfg.min_std)));
+            let bootstrap: Tensor = (1.0 - &terminal) * cfg.discount;
+            let td: Tensor = &reward + bootstrap * next_q.reshape([horizon, batch_size, 1]);
+            (float(self.target.encode(&next_obs)).reshape([horizon, batch_size, -1]), td)
+        });
+
         let mut z = self.model.encode(&obs.get(0));
         let mut zs = vec![z.detach()];
-        let zeros = || Tensor::zeros([cfg.batch_size as i64, 1], (Kind::Float, self.device));
+        let zeros = || Tensor::zeros([batch_size, 1], (Kind::Float, self.device));
         let (mut consistency, mut reward_loss, mut value_loss, mut priority) = (zeros(), zeros(), zeros(), zeros());
         for t in 0..horizon {
             let a = action.get(t);
             let (q1, q2) = self.model.q(&z, &a);
-            let (q1, q2) = (float(q1), float(q2));
+            let (q1, q2, td_target) = (float(q1), float(q2), td_targets.get(t));
             let (next_z, reward_hat) = self.model.next(&z, &a);
-            let (target_z, td_target) = tch::no_grad(|| {
-                let next_obs = obs.get(t + 1);
-                let online_next = self.model.encode(&next_obs);
-                let next_q = float(self.target.min_q(&online_next, &self.policy.act(&online_next, cfg.min_std)));
-                // No bootstrap through a true terminal state; truncations bootstrap.
-                let bootstrap = (1.0 - terminal.get(t)) * cfg.discount;
-                (float(self.target.encode(&next_obs)), reward.get(t) + bootstrap * next_q)
-            });
             z = next_z;
             zs.push(z.detach());
             let rho = cfg.rho.powi(t as i32);
-            let reward_hat = float(reward_hat);
-            consistency += mse_rows(&float(z.shallow_clone()), &target_z) * rho;
-            reward_loss += (reward_hat - reward.get(t)).square() * rho;
+            consistency += mse_rows(&float(z.shallow_clone()), &target_zs.get(t)) * rho;
+            reward_loss += (float(reward_hat) - reward.get(t)).square() * rho;
             value_loss += ((&q1 - &td_target).square() + (&q2 - &td_target).square()) * rho;
             priority += ((&q1 - &td_target).abs() + (&q2 - &td_target).abs()) * rho;
         }
@@ -180,11 +185,13 @@ impl TdMpc {
             let _ = p.set_requires_grad(false);
         }
         let cfg = &self.cfg;
-        let mut loss = Tensor::zeros([], (Kind::Float, self.device));
-        for (t, z) in zs.iter().enumerate() {
-            let q = self.model.min_q(z, &self.policy.act(z, cfg.min_std));
-            loss -= q.to_kind(Kind::Float).mean(Kind::Float) * cfg.rho.powi(t as i32);
-        }
+        // All H + 1 latents in one batch: loss = -sum_t rho^t mean_b min Q(z_t, pi(z_t)).
+        let (steps, batch) = (zs.len() as i64, zs[0].size()[0]);
+        let z = Tensor::cat(zs, 0);
+        let q = self.model.min_q(&z, &self.policy.act(&z, cfg.min_std)).to_kind(Kind::Float);
+        let rho: Vec<f32> = (0..steps).map(|t| cfg.rho.powi(t as i32) as f32).collect();
+        let per_step = q.reshape([steps, batch]).mean_dim(1, false, Kind::Float);
+        let loss = -(per_step * Tensor::from_slice(&rho).to_device(self.device)).sum(Kind::Float);
         self.pi_opt.zero_grad();
         loss.backward();
         clip_grad_norm(&self.pi_opt.parameters(), cfg.grad_clip_norm);

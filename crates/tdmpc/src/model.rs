@@ -28,7 +28,11 @@ impl Dense {
 
     fn forward(&self, x: &Tensor) -> Tensor {
         let kind = x.kind();
-        if kind == self.w.kind() { x.linear(&self.w, Some(&self.b)) } else { x.linear(&self.w.to_kind(kind), Some(&self.b.to_kind(kind))) }
+        if kind == self.w.kind() {
+            x.linear(&self.w, Some(&self.b))
+        } else {
+            x.linear(&self.w.to_kind(kind), Some(&self.b.to_kind(kind)))
+        }
     }
 
     fn cast(&self, kind: Kind) -> Self {
@@ -120,7 +124,10 @@ impl Told {
         let (latent, za) = (cfg.latent_dim, cfg.latent_dim + action_dim);
         let encoder = path / "h";
         Told {
-            h: [Dense::new(&encoder / "0", obs_dim, cfg.enc_dim, false), Dense::new(&encoder / "1", cfg.enc_dim, latent, false)],
+            h: [
+                Dense::new(&encoder / "0", obs_dim, cfg.enc_dim, false),
+                Dense::new(&encoder / "1", cfg.enc_dim, latent, false),
+            ],
             d: Mlp::new(&(path / "d"), za, cfg.mlp_dim, latent, false),
             r: Mlp::new(&(path / "r"), za, cfg.mlp_dim, 1, true),
             q1: QHead::new(&(path / "q1"), za, cfg.mlp_dim),
