@@ -210,3 +210,29 @@ fn bad_sac_hyperparameters_fail_with_the_near_names() {
     let out = sac(&dir, 400, 400, &["--set", "action_repeat=0"]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected a positive integer"));
 }
+
+#[test]
+fn sac_trains_on_dmcontrol_in_one_process_with_mujoco() {
+    // torch must be imported before dm_control's GL stack: the other order segfaulted.
+    let dir = tempdir("sac-dmc");
+    let out = Command::new(env!("CARGO_BIN_EXE_tdmpc-bench"))
+        .args(["train", "--algo", "sac", "--task", "dmc:cartpole-swingup", "--seed", "1", "--threads", "1"])
+        .args([
+            "--env-steps",
+            "2000",
+            "--eval-every",
+            "1000",
+            "--eval-episodes",
+            "1",
+            "--set",
+            "learning_starts=100",
+            "--out",
+        ])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let eval = csv(&dir.join("eval.csv"));
+    assert_eq!(eval.len(), 1 + 3);
+    assert!(eval[1..].iter().all(|r| r[10] == "1000"), "1000 env steps per DMControl episode");
+}

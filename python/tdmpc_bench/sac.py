@@ -11,6 +11,7 @@ import difflib
 import inspect
 
 import torch  # before anything that may load MuJoCo's GL stack (see DESIGN.md)
+import torch._dynamo  # noqa: F401  (SB3 imports it; triton segfaults if MuJoCo's EGL came first)
 import gymnasium as gym
 import numpy as np
 from stable_baselines3 import SAC
