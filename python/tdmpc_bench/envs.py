@@ -46,7 +46,7 @@ class DMControl(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, domain, task, seed=0):
-        from dm_control import suite
+        suite = _dm_control_suite()
 
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
         spec = self._env.action_spec()
@@ -116,8 +116,17 @@ class FlatFloat32(gym.ObservationWrapper):
         return _as_obs(gym.spaces.flatten(self._source, observation))
 
 
-def _dmc_catalogue():
+def _dm_control_suite():
+    # torch (with torch._dynamo) must be imported before dm_control brings up MuJoCo's EGL
+    # stack, or a later torch import in the same process (SB3) segfaults in triton.
+    import torch._dynamo  # noqa: F401
     from dm_control import suite
+
+    return suite
+
+
+def _dmc_catalogue():
+    suite = _dm_control_suite()
 
     aliases = {v: k for k, v in DMC_DOMAIN_ALIASES.items()}
     return {

@@ -124,10 +124,6 @@ fn split_overrides(args: &TrainArgs) -> Result<(usize, Vec<(String, String)>)> {
 /// Run (or resume) one SAC run; returns the final evaluation's mean return.
 pub fn train(args: &TrainArgs) -> Result<f64> {
     let (repeat, sb3_overrides) = split_overrides(args)?;
-    // torch (and torch._dynamo) must be imported before dm_control's MuJoCo GL stack:
-    // the other order segfaults in triton's import (DESIGN.md, measured facts).
-    gym::python::init(None)?;
-    Python::attach(|py| sac_module(py).map(drop))?;
     let env = gym::make(&args.task, args.seed, Some(repeat))?;
     let mut eval_env = gym::make(&args.task, args.seed, Some(repeat))?;
     let (obs_dim, action_dim) = (env.observation_space().flat_dim(), env.action_space().flat_dim());
