@@ -176,7 +176,11 @@ impl RunDir {
         write_atomic(&Self::manifest_path(&self.path), text.as_bytes())
     }
 
-    pub fn mark_done(&self) -> Result<()> {
+    /// Record the end in the manifest, then mark the run done.
+    pub fn finish(&self, manifest: &mut serde_json::Value, wall_s: f64) -> Result<()> {
+        manifest["finished_unix_s"] = serde_json::json!(crate::train::unix_seconds());
+        manifest["wall_s"] = serde_json::json!(wall_s);
+        self.write_manifest(manifest)?;
         write_atomic(&Self::done_path(&self.path), b"")
     }
 }

@@ -143,10 +143,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
         bar.set_position(progress.agent_step * repeat);
     };
     bar.finish();
-    manifest["finished_unix_s"] = json!(unix_seconds());
-    manifest["wall_s"] = json!(wall_at_start + clock.elapsed().as_secs_f64());
-    run.write_manifest(&manifest)?;
-    run.mark_done()?;
+    run.finish(&mut manifest, wall_at_start + clock.elapsed().as_secs_f64())?;
     // A finished run needs no checkpoint; its replay buffer is the bulk of the directory.
     let _ = std::fs::remove_file(&checkpoint_path);
     Ok(final_return)
