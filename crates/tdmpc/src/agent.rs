@@ -285,6 +285,15 @@ mod tests {
         }
     }
 
+    /// Overwrite every variable of `vs` with N(0, scale^2) noise, so gradients are non-trivial.
+    fn randomise(vs: &nn::VarStore, scale: f64) {
+        tch::no_grad(|| {
+            for (_, mut v) in vs.variables() {
+                v.copy_(&(v.randn_like() * scale));
+            }
+        });
+    }
+
     fn snapshot(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
         let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(k, v)| (k, v.copy())).collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
@@ -314,12 +323,7 @@ mod tests {
     fn the_policy_loss_leaves_q_unchanged() {
         tch::manual_seed(1);
         let mut agent = TdMpc::new(3, 1, small(), Device::Cpu).unwrap();
-        // Give Q something non-trivial to differentiate.
-        tch::no_grad(|| {
-            for (_, mut v) in agent.model_vs.variables() {
-                v.copy_(&(v.randn_like() * 0.1));
-            }
-        });
+        randomise(&agent.model_vs, 0.1);
         let before_model = snapshot(&agent.model_vs);
         let before_pi = snapshot(&agent.pi_vs);
         let zs: Vec<Tensor> = (0..3).map(|_| Tensor::randn([16, 8], (Kind::Float, Device::Cpu))).collect();
@@ -334,11 +338,7 @@ mod tests {
     fn the_target_is_an_exponential_moving_average() {
         tch::manual_seed(2);
         let mut agent = TdMpc::new(3, 1, small(), Device::Cpu).unwrap();
-        tch::no_grad(|| {
-            for (_, mut v) in agent.model_vs.variables() {
-                v.copy_(&v.randn_like());
-            }
-        });
+        randomise(&agent.model_vs, 1.0);
         let online = snapshot(&agent.model_vs);
         let target = snapshot(&agent.target_vs);
         agent.ema_target();
