@@ -1,5 +1,10 @@
-//! Adam, as torch.optim.Adam computes it, with its state open for checkpoints
-//! (tch's optimiser keeps its moments inside libtorch, out of reach of a resume).
+//! Adam with gradient-norm clipping, as torch.optim.Adam and clip_grad_norm_ compute them,
+//! with its state open for checkpoints (tch's optimiser keeps its moments inside libtorch,
+//! out of reach of a resume).
+//!
+//! The moments live in one flat buffer per optimiser and the gradients are flattened once per
+//! step, so a step is a dozen tensor operations whatever the number of parameters (a loop
+//! over TOLD's 32 parameters cost ~10 operations each).
 
 use tch::{Kind, Tensor, nn};
 
@@ -8,61 +13,84 @@ pub struct Adam {
     lr: f64,
     betas: (f64, f64),
     eps: f64,
-    /// (name, parameter, first moment, second moment), sorted by name.
-    params: Vec<(String, Tensor, Tensor, Tensor)>,
+    /// (name, parameter), sorted by name; their elements are laid end to end in `m` and `v`.
+    params: Vec<(String, Tensor)>,
+    /// First and second moments of every parameter, flat.
+    m: Tensor,
+    v: Tensor,
     steps: i64,
 }
 
 impl Adam {
     /// Adam over every trainable variable of `vs` (betas 0.9, 0.999; eps 1e-8).
     pub fn new(vs: &nn::VarStore, lr: f64) -> Self {
-        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, v)| v.requires_grad()).collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let params = vars
-            .into_iter()
-            .map(|(name, p)| {
-                let (m, v) = (p.zeros_like(), p.zeros_like());
-                (name, p, m, v)
-            })
-            .collect();
-        Adam { lr, betas: (0.9, 0.999), eps: 1e-8, params, steps: 0 }
-    }
-
-    pub fn parameters(&self) -> Vec<Tensor> {
-        self.params.iter().map(|(_, p, _, _)| p.shallow_clone()).collect()
+        let mut params: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, v)| v.requires_grad()).collect();
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let total: i64 = params.iter().map(|(_, p)| p.numel() as i64).sum();
+        let zeros = || Tensor::zeros([total], (Kind::Float, vs.device()));
+        Adam { lr, betas: (0.9, 0.999), eps: 1e-8, params, m: zeros(), v: zeros(), steps: 0 }
     }
 
     pub fn zero_grad(&mut self) {
-        for (_, p, _, _) in &mut self.params {
+        for (_, p) in &mut self.params {
             p.zero_grad();
         }
     }
 
-    pub fn step(&mut self) {
+    /// Scale the gradients so that their joint L2 norm is at most `max_norm`, then take one
+    /// Adam step. Returns the norm before clipping. A parameter without a gradient counts as a
+    /// zero gradient (in TD-MPC every parameter takes part in its loss).
+    pub fn step(&mut self, max_norm: f64) -> f64 {
         self.steps += 1;
         let (b1, b2) = self.betas;
         let correction1 = 1.0 - b1.powi(self.steps as i32);
         let correction2_sqrt = (1.0 - b2.powi(self.steps as i32)).sqrt();
         tch::no_grad(|| {
-            for (_, p, m, v) in &mut self.params {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                let _ = m.g_mul_scalar_(b1).g_add_(&(&g * (1.0 - b1)));
-                let _ = v.g_mul_scalar_(b2).g_add_(&(g.square() * (1.0 - b2)));
-                let denom = v.sqrt() / correction2_sqrt + self.eps;
-                let _ = p.g_sub_(&(&*m / denom * (self.lr / correction1)));
+            let grads: Vec<Tensor> = self
+                .params
+                .iter()
+                .map(|(_, p)| {
+                    let g = p.grad();
+                    if g.defined() { g.reshape([-1]) } else { p.zeros_like().reshape([-1]) }
+                })
+                .collect();
+            let mut g = Tensor::cat(&grads, 0);
+            let norm = g.norm().double_value(&[]);
+            let coef = max_norm / (norm + 1e-6);
+            if coef < 1.0 {
+                let _ = g.g_mul_scalar_(coef);
             }
-        });
+            let _ = self.m.lerp_(&g, 1.0 - b1);
+            let _ = self.v.g_mul_scalar_(b2).addcmul_(&g, &g.g_mul_scalar(1.0 - b2));
+            let denom = self.v.sqrt().g_div_scalar_(correction2_sqrt).g_add_scalar_(self.eps);
+            let delta = (&self.m / denom).g_mul_scalar_(self.lr / correction1);
+            for ((_, p), d) in self.params.iter().zip(self.split(&delta)) {
+                let _ = p.shallow_clone().g_sub_(&d);
+            }
+            norm
+        })
     }
 
-    /// The moments and the step count, named for a checkpoint.
+    /// `flat` cut into views shaped like the parameters, in order.
+    fn split(&self, flat: &Tensor) -> Vec<Tensor> {
+        let mut offset = 0;
+        self.params
+            .iter()
+            .map(|(_, p)| {
+                let n = p.numel() as i64;
+                let view = flat.narrow(0, offset, n).view(p.size().as_slice());
+                offset += n;
+                view
+            })
+            .collect()
+    }
+
+    /// The moments (per parameter) and the step count, named for a checkpoint.
     pub fn state(&self) -> Vec<(String, Tensor)> {
         let mut state = vec![("steps".to_string(), Tensor::from_slice(&[self.steps]))];
-        for (name, _, m, v) in &self.params {
-            state.push((format!("m.{name}"), m.shallow_clone()));
-            state.push((format!("v.{name}"), v.shallow_clone()));
+        for (((name, _), m), v) in self.params.iter().zip(self.split(&self.m)).zip(self.split(&self.v)) {
+            state.push((format!("m.{name}"), m));
+            state.push((format!("v.{name}"), v));
         }
         state
     }
@@ -71,8 +99,9 @@ impl Adam {
     pub fn load_state(&mut self, lookup: &dyn Fn(&str) -> Option<Tensor>) -> Result<(), String> {
         let missing = |k: &str| format!("checkpoint lacks optimiser entry {k}");
         self.steps = lookup("steps").ok_or_else(|| missing("steps"))?.int64_value(&[0]);
+        let (ms, vs) = (self.split(&self.m), self.split(&self.v));
         tch::no_grad(|| {
-            for (name, _, m, v) in &mut self.params {
+            for (((name, _), mut m), mut v) in self.params.iter().zip(ms).zip(vs) {
                 m.copy_(&lookup(&format!("m.{name}")).ok_or_else(|| missing(name))?.to_kind(Kind::Float));
                 v.copy_(&lookup(&format!("v.{name}")).ok_or_else(|| missing(name))?.to_kind(Kind::Float));
             }
@@ -87,16 +116,46 @@ mod tests {
 
     #[test]
     fn matches_torch_adam_on_a_quadratic() {
-        // torch.optim.Adam([x], lr=0.1) on f(x) = sum(x^2) from x = [1, -2], three steps,
-        // computed by hand: the first step moves each coordinate by lr against its sign.
+        // torch.optim.Adam([x], lr=0.1) on f(x) = sum(x^2) from x = [1, -2]: the first step
+        // moves each coordinate by lr against its sign.
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let x = vs.root().var_copy("x", &Tensor::from_slice(&[1.0f32, -2.0]));
         let mut adam = Adam::new(&vs, 0.1);
         adam.zero_grad();
         (&x * &x).sum(Kind::Float).backward();
-        adam.step();
+        adam.step(f64::INFINITY);
         let after = Vec::<f32>::try_from(&x).unwrap();
         assert!((after[0] - 0.9).abs() < 1e-5 && (after[1] + 1.9).abs() < 1e-5, "{after:?}");
         assert_eq!(adam.state().len(), 3);
+    }
+
+    #[test]
+    fn clips_the_joint_gradient_norm_as_torch_does() {
+        // Two parameters with gradients [6] and [8] (norm 10) clipped to norm 5: [3] and [4].
+        // Adam's first step is lr * g / |g| whatever the scale, so read the moment instead.
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let a = vs.root().var_copy("a", &Tensor::from_slice(&[3.0f32]));
+        let b = vs.root().var_copy("b", &Tensor::from_slice(&[4.0f32]));
+        let mut adam = Adam::new(&vs, 0.1);
+        adam.zero_grad();
+        (&a * &a + &b * &b).sum(Kind::Float).backward();
+        let norm = adam.step(5.0);
+        assert!((norm - 10.0).abs() < 1e-5, "norm before clipping {norm}");
+        let m = Vec::<f32>::try_from(&adam.m).unwrap(); // m = (1 - 0.9) * clipped g
+        assert!((m[0] - 0.3).abs() < 1e-5 && (m[1] - 0.4).abs() < 1e-5, "{m:?}");
+    }
+
+    #[test]
+    fn a_checkpointed_state_restores_the_moments() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let x = vs.root().var_copy("x", &Tensor::from_slice(&[1.0f32, -2.0]));
+        let mut adam = Adam::new(&vs, 0.1);
+        (&x * &x).sum(Kind::Float).backward();
+        adam.step(10.0);
+        let saved: Vec<(String, Tensor)> = adam.state().into_iter().map(|(k, t)| (k, t.copy())).collect();
+        let mut fresh = Adam::new(&vs, 0.1);
+        fresh.load_state(&|k| saved.iter().find(|(n, _)| n == k).map(|(_, t)| t.shallow_clone())).unwrap();
+        assert_eq!(fresh.steps, 1);
+        assert!(fresh.m.equal(&adam.m) && fresh.v.equal(&adam.v));
     }
 }

@@ -92,7 +92,7 @@ impl TdMpc {
     pub fn act(&mut self, obs: &Tensor, state: &mut PlanState, step: usize, explore: bool) -> Plan {
         let _guard = tch::no_grad_guard();
         if self.plan_kind != Kind::Float && self.planning_copy.is_none() {
-            self.planning_copy = Some((self.model.cast(self.plan_kind), self.policy.cast(self.plan_kind)));
+            self.planning_copy = Some((self.model.detached(self.plan_kind), self.policy.detached(self.plan_kind)));
         }
         let (model, policy) = match &self.planning_copy {
             Some((model, policy)) => (model, policy),
@@ -119,6 +119,8 @@ impl TdMpc {
         let (obs, action) = (to(&batch.obs).to_kind(self.update_kind), to(&batch.action).to_kind(self.update_kind));
         let float = |t: Tensor| t.to_kind(Kind::Float);
         let horizon = cfg.horizon as i64;
+        // Every weight cast to the update kind once, not once per use (a no-op in f32).
+        let (model, target) = (self.model.cast(self.update_kind), self.target.detached(self.update_kind));
 
         let batch_size = cfg.batch_size as i64;
         // The targets depend only on the observed sequence, so all H steps are computed in
@@ -127,22 +129,22 @@ impl TdMpc {
         // terminal state (truncations bootstrap).
         let (target_zs, td_targets) = tch::no_grad(|| {
             let next_obs = obs.narrow(0, 1, horizon).reshape([horizon * batch_size, -1]);
-            let online_next = self.model.encode(&next_obs);
-            let next_q = float(self.target.min_q(&online_next, &self.policy.act(&online_next, cfg.min_std)));
+            let online_next = model.encode(&next_obs);
+            let next_q = float(target.min_q(&online_next, &self.policy.act(&online_next, cfg.min_std)));
             let bootstrap: Tensor = (1.0 - &terminal) * cfg.discount;
             let td: Tensor = &reward + bootstrap * next_q.reshape([horizon, batch_size, 1]);
-            (float(self.target.encode(&next_obs)).reshape([horizon, batch_size, -1]), td)
+            (float(target.encode(&next_obs)).reshape([horizon, batch_size, -1]), td)
         });
 
-        let mut z = self.model.encode(&obs.get(0));
+        let mut z = model.encode(&obs.get(0));
         let mut zs = vec![z.detach()];
         let zeros = || Tensor::zeros([batch_size, 1], (Kind::Float, self.device));
         let (mut consistency, mut reward_loss, mut value_loss, mut priority) = (zeros(), zeros(), zeros(), zeros());
         for t in 0..horizon {
             let a = action.get(t);
-            let (q1, q2) = self.model.q(&z, &a);
+            let (q1, q2) = model.q(&z, &a);
             let (q1, q2, td_target) = (float(q1), float(q2), td_targets.get(t));
-            let (next_z, reward_hat) = self.model.next(&z, &a);
+            let (next_z, reward_hat) = model.next(&z, &a);
             z = next_z;
             zs.push(z.detach());
             let rho = cfg.rho.powi(t as i32);
@@ -158,11 +160,10 @@ impl TdMpc {
         self.model_opt.zero_grad();
         // The reference scales this gradient by 1/H with a hook; scaling the loss is the same.
         (&weighted / horizon as f64).backward();
-        let grad_norm = clip_grad_norm(&self.model_opt.parameters(), cfg.grad_clip_norm);
-        self.model_opt.step();
+        let grad_norm = self.model_opt.step(cfg.grad_clip_norm);
         replay.update_priorities(&batch.idxs, &priority.clamp_max(1e4).detach().to_device(Device::Cpu));
 
-        let pi = self.update_pi(&zs);
+        let pi = self.update_pi(&self.model.detached(self.update_kind), &zs);
         self.updates += 1;
         if self.updates.is_multiple_of(self.cfg.update_freq) {
             self.ema_target();
@@ -176,29 +177,21 @@ impl TdMpc {
         }
     }
 
-    /// Policy loss: sum_t rho^t mean(-min Q(z_t, pi(z_t))) over the detached latents. Q's
-    /// parameters take no gradient here (the reference's track_q_grad(False)) and only pi's
-    /// optimiser steps, so Q does not move.
-    fn update_pi(&mut self, zs: &[Tensor]) -> f64 {
-        let q_params = self.model.q_parameters();
-        for p in &q_params {
-            let _ = p.set_requires_grad(false);
-        }
+    /// Policy loss: sum_t rho^t mean(-min Q(z_t, pi(z_t))) over the detached latents. Q comes
+    /// from `frozen`, a detached snapshot of the updated model, so Q's parameters take no
+    /// gradient (the reference's track_q_grad(False)) and only pi's optimiser steps.
+    fn update_pi(&mut self, frozen: &Told, zs: &[Tensor]) -> f64 {
         let cfg = &self.cfg;
         // All H + 1 latents in one batch: loss = -sum_t rho^t mean_b min Q(z_t, pi(z_t)).
         let (steps, batch) = (zs.len() as i64, zs[0].size()[0]);
         let z = Tensor::cat(zs, 0);
-        let q = self.model.min_q(&z, &self.policy.act(&z, cfg.min_std)).to_kind(Kind::Float);
+        let q = frozen.min_q(&z, &self.policy.act(&z, cfg.min_std)).to_kind(Kind::Float);
         let rho: Vec<f32> = (0..steps).map(|t| cfg.rho.powi(t as i32) as f32).collect();
         let per_step = q.reshape([steps, batch]).mean_dim(1, false, Kind::Float);
         let loss = -(per_step * Tensor::from_slice(&rho).to_device(self.device)).sum(Kind::Float);
         self.pi_opt.zero_grad();
         loss.backward();
-        clip_grad_norm(&self.pi_opt.parameters(), cfg.grad_clip_norm);
-        self.pi_opt.step();
-        for p in &q_params {
-            let _ = p.set_requires_grad(true);
-        }
+        self.pi_opt.step(cfg.grad_clip_norm);
         loss.double_value(&[])
     }
 
@@ -250,22 +243,6 @@ impl TdMpc {
         }
         Ok(())
     }
-}
-
-/// Scale the gradients of `vars` so that their joint L2 norm is at most `max`; return the
-/// norm before clipping (torch's clip_grad_norm_).
-pub fn clip_grad_norm(vars: &[Tensor], max: f64) -> f64 {
-    tch::no_grad(|| {
-        let grads: Vec<Tensor> = vars.iter().map(Tensor::grad).filter(Tensor::defined).collect();
-        let norm = grads.iter().map(|g| g.square().sum(Kind::Float).double_value(&[])).sum::<f64>().sqrt();
-        let coef = max / (norm + 1e-6);
-        if coef < 1.0 {
-            for mut g in grads {
-                let _ = g.g_mul_scalar_(coef);
-            }
-        }
-        norm
-    })
 }
 
 #[cfg(test)]
@@ -327,7 +304,7 @@ mod tests {
         let before_model = snapshot(&agent.model_vs);
         let before_pi = snapshot(&agent.pi_vs);
         let zs: Vec<Tensor> = (0..3).map(|_| Tensor::randn([16, 8], (Kind::Float, Device::Cpu))).collect();
-        agent.update_pi(&zs);
+        agent.update_pi(&agent.model.detached(Kind::Float), &zs);
         let after_model = snapshot(&agent.model_vs);
         assert!(before_model.iter().zip(&after_model).all(|(a, b)| a.1.equal(&b.1)), "model (incl. Q) unchanged");
         let after_pi = snapshot(&agent.pi_vs);
@@ -373,15 +350,5 @@ mod tests {
         assert!([last.consistency, last.reward, last.value, last.pi, last.grad_norm].iter().all(|x| x.is_finite()));
         assert!(last.reward < first.reward, "reward loss falls: {} -> {}", first.reward, last.reward);
         assert_eq!(agent.updates(), 61);
-    }
-
-    #[test]
-    fn gradient_clipping_matches_torch() {
-        let x = Tensor::from_slice(&[3.0f32, 4.0]).set_requires_grad(true);
-        (&x * &x).sum(Kind::Float).backward(); // grad = 2x = [6, 8], norm 10
-        let norm = clip_grad_norm(std::slice::from_ref(&x), 5.0);
-        assert!((norm - 10.0).abs() < 1e-6);
-        let g = Vec::<f32>::try_from(x.grad()).unwrap();
-        assert!((g[0] - 3.0).abs() < 1e-4 && (g[1] - 4.0).abs() < 1e-4, "{g:?}");
     }
 }

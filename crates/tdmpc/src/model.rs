@@ -2,9 +2,9 @@
 //! and the policy pi, with the reference's layer shapes and initialisation.
 //!
 //! Parameters are f32 masters. Every layer computes in the kind of its input: a bf16 input
-//! casts the weights to bf16 on the way (autocast by hand), and gradients flow back through
-//! the cast into the f32 masters. [`Told::cast`] makes a detached copy in one kind for
-//! planning, where weights do not change between updates.
+//! casts the weights to bf16 on the way (autocast by hand). [`Told::cast`] casts every weight
+//! once instead, for an update (gradients flow back through the cast into the f32 masters);
+//! [`Told::detached`] makes a snapshot outside every gradient, for planning and targets.
 
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
@@ -35,9 +35,22 @@ impl Dense {
         }
     }
 
-    fn cast(&self, kind: Kind) -> Self {
-        Dense { w: self.w.detach().to_kind(kind), b: self.b.detach().to_kind(kind) }
+    fn map(&self, f: &impl Fn(&Tensor) -> Tensor) -> Self {
+        Dense { w: f(&self.w), b: f(&self.b) }
     }
+}
+
+/// ELU. Where no gradient is needed it is computed as max(x, exp(min(x, 0)) - 1), the same
+/// function (e^x - 1 >= x): libtorch's elu goes through expm1, several times slower than exp,
+/// and was the largest single cost of planning. With a gradient the native op keeps the
+/// backward pass to one kernel.
+fn elu(x: &Tensor) -> Tensor {
+    if x.requires_grad() {
+        return x.elu();
+    }
+    let mut y = x.clamp_max(0.0);
+    let _ = y.exp_().g_sub_scalar_(1.0).clamp_min_tensor_(x);
+    y
 }
 
 /// Linear -> ELU -> Linear -> ELU -> Linear: the shape of d, R and pi.
@@ -55,12 +68,12 @@ impl Mlp {
 
     fn forward(&self, x: &Tensor) -> Tensor {
         let [a, b, c] = &self.0;
-        c.forward(&b.forward(&a.forward(x).elu()).elu())
+        c.forward(&elu(&b.forward(&elu(&a.forward(x)))))
     }
 
-    fn cast(&self, kind: Kind) -> Self {
+    fn map(&self, f: &impl Fn(&Tensor) -> Tensor) -> Self {
         let [a, b, c] = &self.0;
-        Mlp([a.cast(kind), b.cast(kind), c.cast(kind)])
+        Mlp([a.map(f), b.map(f), c.map(f)])
     }
 }
 
@@ -86,24 +99,20 @@ impl QHead {
 
     fn forward(&self, x: &Tensor) -> Tensor {
         let h = self.first.forward(x);
-        let (w, b) = (self.norm.0.to_kind(h.kind()), self.norm.1.to_kind(h.kind()));
-        let h = h.layer_norm([h.size()[h.dim() - 1]], Some(&w), Some(&b), 1e-5, true).tanh();
-        self.last.forward(&self.hidden.forward(&h).elu())
+        let kind = h.kind();
+        // Normalised and squashed in f32: libtorch's bf16 tanh is several times slower than
+        // its f32 tanh on CPU, more than the two casts cost.
+        let (w, b) = (self.norm.0.to_kind(Kind::Float), self.norm.1.to_kind(Kind::Float));
+        let h = h.to_kind(Kind::Float).layer_norm([h.size()[h.dim() - 1]], Some(&w), Some(&b), 1e-5, true).tanh();
+        self.last.forward(&elu(&self.hidden.forward(&h.to_kind(kind))))
     }
 
-    fn parameters(&self) -> Vec<Tensor> {
-        let layers = [&self.first, &self.hidden, &self.last];
-        let mut params: Vec<Tensor> = layers.iter().flat_map(|l| [l.w.shallow_clone(), l.b.shallow_clone()]).collect();
-        params.extend([self.norm.0.shallow_clone(), self.norm.1.shallow_clone()]);
-        params
-    }
-
-    fn cast(&self, kind: Kind) -> Self {
+    fn map(&self, f: &impl Fn(&Tensor) -> Tensor) -> Self {
         QHead {
-            first: self.first.cast(kind),
-            norm: (self.norm.0.detach().to_kind(kind), self.norm.1.detach().to_kind(kind)),
-            hidden: self.hidden.cast(kind),
-            last: self.last.cast(kind),
+            first: self.first.map(f),
+            norm: (f(&self.norm.0), f(&self.norm.1)),
+            hidden: self.hidden.map(f),
+            last: self.last.map(f),
         }
     }
 }
@@ -135,20 +144,29 @@ impl Told {
         }
     }
 
-    /// A detached copy computing in `kind`, for planning.
+    /// A copy computing in `kind` whose gradients flow back into these weights.
     pub fn cast(&self, kind: Kind) -> Self {
+        self.map(&|t| t.to_kind(kind))
+    }
+
+    /// A snapshot computing in `kind`, outside every gradient.
+    pub fn detached(&self, kind: Kind) -> Self {
+        self.map(&|t| t.detach().to_kind(kind))
+    }
+
+    fn map(&self, f: &impl Fn(&Tensor) -> Tensor) -> Self {
         Told {
-            h: [self.h[0].cast(kind), self.h[1].cast(kind)],
-            d: self.d.cast(kind),
-            r: self.r.cast(kind),
-            q1: self.q1.cast(kind),
-            q2: self.q2.cast(kind),
+            h: [self.h[0].map(f), self.h[1].map(f)],
+            d: self.d.map(f),
+            r: self.r.map(f),
+            q1: self.q1.map(f),
+            q2: self.q2.map(f),
         }
     }
 
     /// h: observation -> latent state.
     pub fn encode(&self, obs: &Tensor) -> Tensor {
-        self.h[1].forward(&self.h[0].forward(obs).elu())
+        self.h[1].forward(&elu(&self.h[0].forward(obs)))
     }
 
     /// (d, R): the next latent state and the predicted reward [.., 1].
@@ -161,11 +179,6 @@ impl Told {
     pub fn q(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
         let za = Tensor::cat(&[z, a], -1);
         (self.q1.forward(&za), self.q2.forward(&za))
-    }
-
-    /// Both Q heads' parameters (handles to the same storage).
-    pub fn q_parameters(&self) -> Vec<Tensor> {
-        self.q1.parameters().into_iter().chain(self.q2.parameters()).collect()
     }
 
     pub fn min_q(&self, z: &Tensor, a: &Tensor) -> Tensor {
@@ -186,9 +199,9 @@ impl Policy {
         Policy { pi: Mlp::new(&(path / "pi"), cfg.latent_dim, cfg.mlp_dim, action_dim, false), action_dim }
     }
 
-    /// A detached copy computing in `kind`, for planning.
-    pub fn cast(&self, kind: Kind) -> Self {
-        Policy { pi: self.pi.cast(kind), action_dim: self.action_dim }
+    /// A snapshot computing in `kind`, outside every gradient.
+    pub fn detached(&self, kind: Kind) -> Self {
+        Policy { pi: self.pi.map(&|t| t.detach().to_kind(kind)), action_dim: self.action_dim }
     }
 
     pub fn action_dim(&self) -> i64 {
@@ -214,4 +227,21 @@ impl Policy {
 /// Mean-over-the-last-dim squared error per row, [.., 1].
 pub fn mse_rows(a: &Tensor, b: &Tensor) -> Tensor {
     (a - b).square().mean_dim(-1, true, Kind::Float)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_fast_elu_is_elu() {
+        let x = Tensor::linspace(-30.0, 5.0, 7001, (Kind::Float, tch::Device::Cpu));
+        let err = f64::try_from((elu(&x) - x.elu()).abs().max()).unwrap();
+        assert!(err < 1e-6, "max |fast - elu| = {err}");
+        let xb = x.to_kind(Kind::BFloat16);
+        let err = f64::try_from((elu(&xb) - xb.elu()).to_kind(Kind::Float).abs().max()).unwrap();
+        assert!(err <= 2f64.powi(-8), "bf16: max |fast - elu| = {err}");
+        let g = x.set_requires_grad(true);
+        assert!(elu(&g).requires_grad(), "with a gradient the native op is used");
+    }
 }
