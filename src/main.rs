@@ -56,6 +56,10 @@ enum Command {
         eval_every: u64,
         #[arg(long, default_value_t = suite::protocol::EVAL_EPISODES)]
         eval_episodes: usize,
+        /// Evaluation episodes run side by side, one planning call per step for all of them
+        /// (default: all; 1 runs them one after another, with the same results).
+        #[arg(long)]
+        eval_envs: Option<usize>,
         /// Override a config key, e.g. --set horizon=3 (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_key_value)]
         set: Vec<(String, String)>,
@@ -78,6 +82,7 @@ enum Command {
         /// Timed repetitions per measurement (the median is reported).
         #[arg(long, default_value_t = 15)]
         reps: usize,
+        /// Where perf.csv goes; the batched-evaluation timings go to eval.csv beside it.
         #[arg(long, default_value = "results/perf/perf.csv")]
         out: PathBuf,
     },
@@ -130,16 +135,29 @@ fn run(cli: Cli) -> Result<()> {
             gym::python::init(cli.venv.as_deref())?;
             envs(&families)
         }
-        Command::Train { task, algo, seed, env_steps, out, eval_every, eval_episodes, set, threads, suite } => {
+        Command::Train {
+            task,
+            algo,
+            seed,
+            env_steps,
+            out,
+            eval_every,
+            eval_episodes,
+            eval_envs,
+            set,
+            threads,
+            suite,
+        } => {
             let task: TaskId = task.parse()?;
             let algo = suite::Algo::parse(&algo)?;
-            if eval_every == 0 || eval_episodes == 0 {
-                bail!("--eval-every and --eval-episodes must be at least 1");
+            if eval_every == 0 || eval_episodes == 0 || eval_envs == Some(0) {
+                bail!("--eval-every, --eval-episodes and --eval-envs must be at least 1");
             }
             gym::python::init(cli.venv.as_deref())?;
             let mut args = suite::TrainArgs::new(algo, task, seed, env_steps, out);
             args.eval_every = eval_every;
             args.eval_episodes = eval_episodes;
+            args.eval_envs = eval_envs.unwrap_or(eval_episodes);
             args.overrides = set;
             args.suite = suite;
             if let Some(threads) = threads {
@@ -158,7 +176,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Perf { tasks, threads, precision, reps, out } => {
             gym::python::init(cli.venv.as_deref())?;
-            let mut text = format!("{}\n", suite::perf::HEADER);
+            let mut rows = Vec::new();
             println!("{}", suite::perf::HEADER);
             for task in &tasks {
                 let env = gym::PyEnv::make(&task.parse()?, 0)?;
@@ -167,15 +185,23 @@ fn run(cli: Cli) -> Result<()> {
                     for &t in &threads {
                         let row = suite::perf::measure(task, obs_dim, action_dim, p, t.max(1), reps.max(1))?;
                         println!("{}", row.csv());
-                        text.push_str(&row.csv());
-                        text.push('\n');
+                        rows.push(row);
                     }
                 }
+            }
+            let eval_out = out.with_file_name("eval.csv");
+            println!("{}", suite::perf::EVAL_HEADER);
+            for row in &rows {
+                println!("{}", row.eval_csv());
             }
             if let Some(dir) = out.parent() {
                 std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
             }
-            suite::run_dir::write_atomic(&out, text.as_bytes())?;
+            let csv = |header: &str, line: &dyn Fn(&suite::perf::PerfRow) -> String| {
+                rows.iter().fold(format!("{header}\n"), |text, row| text + &line(row) + "\n")
+            };
+            suite::run_dir::write_atomic(&out, csv(suite::perf::HEADER, &|r| r.csv()).as_bytes())?;
+            suite::run_dir::write_atomic(&eval_out, csv(suite::perf::EVAL_HEADER, &|r| r.eval_csv()).as_bytes())?;
             Ok(())
         }
         Command::EnvCheck { task, seed, action_repeat } => {

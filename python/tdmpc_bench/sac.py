@@ -110,9 +110,9 @@ def learn(model, steps):
 
 
 def act(model, obs):
-    """The deterministic action for one observation."""
+    """The deterministic actions for a batch of observations (a list of lists), row by row."""
     action, _ = model.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
-    return [float(x) for x in np.asarray(action).reshape(-1)]
+    return np.asarray(action, dtype=np.float64).reshape(len(obs), -1).tolist()
 
 
 def save(model, model_path, buffer_path):

@@ -8,9 +8,14 @@ use tch::{Device, Kind, Tensor};
 use tdmpc::{Config, Episode, PlanState, Precision, Replay, TdMpc, flops};
 
 use crate::Result;
+use crate::protocol::EVAL_EPISODES;
 
 pub const HEADER: &str =
     "task,precision,threads,plan_ms,update_ms,agent_step_ms,gflop_per_step,achieved_gflops,peak_gflops";
+
+/// Batched against sequential evaluation: the planning time of one evaluation step of
+/// EVAL_EPISODES episodes, as that many one-env calls or as one call for all of them.
+pub const EVAL_HEADER: &str = "task,precision,threads,episodes,sequential_ms,batched_ms,speedup";
 
 /// One measured configuration.
 #[derive(Debug, Clone)]
@@ -22,6 +27,8 @@ pub struct PerfRow {
     pub update_ms: f64,
     pub gflop_per_step: f64,
     pub peak_gflops: f64,
+    pub eval_sequential_ms: f64,
+    pub eval_batched_ms: f64,
 }
 
 impl PerfRow {
@@ -41,6 +48,19 @@ impl PerfRow {
             self.gflop_per_step,
             self.gflop_per_step / self.agent_step_ms() * 1e3,
             self.peak_gflops
+        )
+    }
+
+    pub fn eval_csv(&self) -> String {
+        format!(
+            "{},{},{},{},{:.2},{:.2},{:.2}",
+            self.task,
+            self.precision.name(),
+            self.threads,
+            EVAL_EPISODES,
+            self.eval_sequential_ms,
+            self.eval_batched_ms,
+            self.eval_sequential_ms / self.eval_batched_ms
         )
     }
 }
@@ -94,12 +114,22 @@ pub fn measure(
     let obs = Tensor::randn([1, obs_dim as i64], (Kind::Float, Device::Cpu));
     // Past both schedules: the full horizon, as for most of a run.
     let step = cfg.horizon_schedule.duration.max(cfg.std_schedule.duration) + 1;
-    let mut state = PlanState::default();
+    let mut state = [PlanState::new(1)];
     let update_ms = median_ms(reps, || {
         agent.update(&mut replay);
     });
     let plan_ms = median_ms(reps, || {
         agent.act(&obs, &mut state, step, true);
+    });
+    let mut states: Vec<PlanState> = (0..EVAL_EPISODES as u64).map(PlanState::new).collect();
+    let eval_sequential_ms = median_ms(reps, || {
+        for state in states.chunks_mut(1) {
+            agent.act(&obs, state, step, false);
+        }
+    });
+    let all_obs = obs.repeat([EVAL_EPISODES as i64, 1]);
+    let eval_batched_ms = median_ms(reps, || {
+        agent.act(&all_obs, &mut states, step, false);
     });
     let gflop = (flops::plan(&cfg, obs_dim, action_dim, cfg.horizon) + flops::update(&cfg, obs_dim, action_dim)) / 1e9;
     Ok(PerfRow {
@@ -110,5 +140,7 @@ pub fn measure(
         update_ms,
         gflop_per_step: gflop,
         peak_gflops: peak_gflops(agent.kinds().0, reps),
+        eval_sequential_ms,
+        eval_batched_ms,
     })
 }

@@ -28,10 +28,15 @@ pub fn rng_seed(seed: u64, eval_index: u64) -> i64 {
     (seed.wrapping_mul(0x9E37_79B9).wrapping_add(eval_index.wrapping_mul(0x85EB_CA6B)) & 0x7FFF_FFFF) as i64
 }
 
-/// A policy under evaluation: deterministic, with per-episode state where it has any.
+/// A policy under evaluation, acting for several episodes at once. Deterministic given the
+/// episodes' seeds, and each episode's actions must not depend on which others share its
+/// batch: that is what makes batched evaluation equal sequential evaluation.
 pub trait Actor {
-    fn start_episode(&mut self);
-    fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>>;
+    /// Begin one episode per seed (the eval episode seeds, for any per-episode randomness).
+    fn start_episodes(&mut self, seeds: &[u64]);
+    /// The actions of the episodes `active` (indices into the current batch), one per
+    /// observation in `obs`.
+    fn act(&mut self, active: &[usize], obs: &[&[f32]]) -> Result<Vec<Vec<f32>>>;
 }
 
 /// When an evaluation happens: its index, the training progress, and the run's clock.
@@ -43,43 +48,67 @@ pub struct EvalPoint {
     pub wall_s: f64,
 }
 
-/// `episodes` evaluation episodes on their protocol seeds; one eval.csv row each. Returns the
-/// mean return. Success counts as Meta-World v3 counts it: the flag was 1 at any step.
+/// One evaluation episode's outcome.
+#[derive(Debug, Clone, Copy, Default)]
+struct Outcome {
+    ret: f64,
+    length: u64,
+    success: Option<bool>,
+}
+
+/// `episodes` evaluation episodes on their protocol seeds, run side by side in batches of
+/// `envs.len()` (one env each, one batched `act` per step); one eval.csv row each, in
+/// episode order. Returns the mean return. Success counts as Meta-World v3 counts it: the
+/// flag was 1 at any step.
 pub fn evaluate(
     actor: &mut dyn Actor,
-    env: &mut dyn Env,
+    envs: &mut [impl Env],
     seed: u64,
     episodes: usize,
     point: &EvalPoint,
     run: &mut RunDir,
 ) -> Result<f64> {
-    let mut total = 0.0;
-    for k in 0..episodes {
-        let (mut obs, _) = env.reset(eval_episode_seed(seed, point.index, k))?;
-        actor.start_episode();
-        let (mut ret, mut length, mut success) = (0.0, 0u64, None);
-        loop {
-            let step = env.step(&actor.act(&obs)?)?;
-            ret += step.reward;
-            length += 1;
-            if let Some(now) = step.info.success {
-                success = Some(success == Some(true) || now);
-            }
-            if step.done() {
-                break;
-            }
-            obs = step.obs;
+    let mut outcomes = vec![Outcome::default(); episodes];
+    let width = envs.len().max(1);
+    for first in (0..episodes).step_by(width) {
+        let batch = &mut envs[..width.min(episodes - first)];
+        let seeds: Vec<u64> = (first..first + batch.len()).map(|k| eval_episode_seed(seed, point.index, k)).collect();
+        let mut obs = Vec::with_capacity(batch.len());
+        for (env, &s) in batch.iter_mut().zip(&seeds) {
+            obs.push(env.reset(s)?.0);
         }
-        total += ret;
+        actor.start_episodes(&seeds);
+        let mut active: Vec<usize> = (0..batch.len()).collect();
+        while !active.is_empty() {
+            let views: Vec<&[f32]> = active.iter().map(|&i| obs[i].as_slice()).collect();
+            let actions = actor.act(&active, &views)?;
+            let mut still = Vec::with_capacity(active.len());
+            for (&i, action) in active.iter().zip(&actions) {
+                let step = batch[i].step(action)?;
+                let outcome = &mut outcomes[first + i];
+                outcome.ret += step.reward;
+                outcome.length += 1;
+                if let Some(now) = step.info.success {
+                    outcome.success = Some(outcome.success == Some(true) || now);
+                }
+                if !step.done() {
+                    still.push(i);
+                }
+                obs[i] = step.obs;
+            }
+            active = still;
+        }
+    }
+    for (k, outcome) in outcomes.iter().enumerate() {
         run.append_eval(&EvalRow {
             env_step: point.agent_step * point.repeat,
             agent_step: point.agent_step,
             episode: k,
-            ret,
-            success,
-            length: length * point.repeat,
+            ret: outcome.ret,
+            success: outcome.success,
+            length: outcome.length * point.repeat,
             wall_s: point.wall_s,
         })?;
     }
-    Ok(total / episodes as f64)
+    Ok(outcomes.iter().map(|o| o.ret).sum::<f64>() / episodes as f64)
 }

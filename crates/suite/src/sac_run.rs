@@ -82,14 +82,12 @@ struct Deterministic<'py> {
 }
 
 impl protocol::Actor for Deterministic<'_> {
-    fn start_episode(&mut self) {}
+    fn start_episodes(&mut self, _seeds: &[u64]) {}
 
-    fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>> {
+    fn act(&mut self, _active: &[usize], obs: &[&[f32]]) -> Result<Vec<Vec<f32>>> {
         let py = self.module.py();
-        self.module
-            .call_method1("act", (&self.model, obs.to_vec()))
-            .and_then(|a| a.extract())
-            .map_err(py_err(py, "SAC predict"))
+        let obs: Vec<Vec<f32>> = obs.iter().map(|o| o.to_vec()).collect();
+        self.module.call_method1("act", (&self.model, obs)).and_then(|a| a.extract()).map_err(py_err(py, "SAC predict"))
     }
 }
 
@@ -125,7 +123,7 @@ fn split_overrides(args: &TrainArgs) -> Result<(usize, Vec<(String, String)>)> {
 pub fn train(args: &TrainArgs) -> Result<f64> {
     let (repeat, sb3_overrides) = split_overrides(args)?;
     let env = gym::make(&args.task, args.seed, Some(repeat))?;
-    let mut eval_env = gym::make(&args.task, args.seed, Some(repeat))?;
+    let mut eval_envs = train::eval_envs(args, repeat)?;
     let (obs_dim, action_dim) = (env.observation_space().flat_dim(), env.action_space().flat_dim());
     if !matches!(env.action_space(), gym::Space::Box { .. }) {
         return Err(SuiteError::Invalid(format!("{}: SAC needs a Box action space", args.task)));
@@ -192,7 +190,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
                 };
                 let mut actor = Deterministic { module: module.clone(), model: model.clone() };
                 let mean =
-                    protocol::evaluate(&mut actor, &mut eval_env, args.seed, args.eval_episodes, &point, &mut run)?;
+                    protocol::evaluate(&mut actor, &mut eval_envs, args.seed, args.eval_episodes, &point, &mut run)?;
                 let env_step = progress.agent_step * repeat;
                 progress.evals_done = env_step / args.eval_every + 1;
                 if bar.is_hidden() {

@@ -48,7 +48,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     tch::set_num_threads(args.threads as i32);
     let repeat = cfg.action_repeat as u64;
     let mut env = gym::make(&args.task, args.seed, Some(cfg.action_repeat))?;
-    let mut eval_env = gym::make(&args.task, args.seed, Some(cfg.action_repeat))?;
+    let mut eval_envs = train::eval_envs(args, cfg.action_repeat)?;
     let action_dim = match env.action_space() {
         Space::Box { shape, .. } => shape.iter().product::<usize>(),
         other => {
@@ -98,10 +98,9 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
                 repeat,
                 wall_s: wall_at_start + clock.elapsed().as_secs_f64(),
             };
-            let mut planner =
-                Planner { agent: &mut agent, state: PlanState::default(), step: progress.agent_step as usize };
+            let mut planner = Planner { agent: &mut agent, states: Vec::new(), step: progress.agent_step as usize };
             let mean =
-                protocol::evaluate(&mut planner, &mut eval_env, args.seed, args.eval_episodes, &point, &mut run)?;
+                protocol::evaluate(&mut planner, &mut eval_envs, args.seed, args.eval_episodes, &point, &mut run)?;
             progress.evals_done = env_step / args.eval_every + 1;
             bar.set_message(format!("eval {mean:.1} at {env_step}"));
             if bar.is_hidden() {
@@ -163,7 +162,7 @@ fn collect_episode(
     let action_dim = env.action_space().flat_dim() as i64;
     let mut episode = Episode { obs, ..Episode::default() };
     let mut current = episode.obs.clone();
-    let mut state = PlanState::default();
+    let mut state = [PlanState::new(protocol::train_episode_seed(seed, progress.episode))];
     let mut ret = 0.0;
     loop {
         let action: Vec<f32> = if progress.agent_step < cfg.seed_steps as u64 {
@@ -187,21 +186,28 @@ fn collect_episode(
     }
 }
 
-/// The planner without exploration noise, as the evaluation protocol's actor.
+/// The planner without exploration noise, as the evaluation protocol's actor: one planning
+/// call per step for all running episodes.
 struct Planner<'a> {
     agent: &'a mut TdMpc,
-    state: PlanState,
+    /// One per episode of the batch; None while lent to a planning call.
+    states: Vec<Option<PlanState>>,
     step: usize,
 }
 
 impl protocol::Actor for Planner<'_> {
-    fn start_episode(&mut self) {
-        self.state.reset();
+    fn start_episodes(&mut self, seeds: &[u64]) {
+        self.states = seeds.iter().map(|&s| Some(PlanState::new(s))).collect();
     }
 
-    fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>> {
-        let plan = self.agent.act(&Tensor::from_slice(obs).unsqueeze(0), &mut self.state, self.step, false);
-        Ok(Vec::<f32>::try_from(plan.action.reshape([-1]))?)
+    fn act(&mut self, active: &[usize], obs: &[&[f32]]) -> Result<Vec<Vec<f32>>> {
+        let mut running: Vec<PlanState> = active.iter().filter_map(|&i| self.states[i].take()).collect();
+        let obs = Tensor::stack(&obs.iter().map(|o| Tensor::from_slice(o)).collect::<Vec<_>>(), 0);
+        let plan = self.agent.act(&obs, &mut running, self.step, false);
+        for (&i, state) in active.iter().zip(running) {
+            self.states[i] = Some(state);
+        }
+        Ok(Vec::<Vec<f32>>::try_from(plan.action)?)
     }
 }
 
@@ -309,5 +315,36 @@ mod tests {
         let mut progress = Progress { agent_step: 95, ..Progress::default() };
         let (episode, _) = collect_episode(&mut agent, &mut env, &cfg, 1, &mut progress, 100).unwrap();
         assert_eq!((episode.len(), progress.agent_step), (5, 100));
+    }
+
+    /// Every eval.csv row of one evaluation of `agent` on LineWalk with `width` envs side by side.
+    fn evaluate_rows(agent: &mut TdMpc, width: usize, name: &str) -> Vec<String> {
+        let dir = std::env::temp_dir().join(format!("tdmpc-bench-eval-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let id = RunId { suite: "test".into(), task: "toy:line-walk".into(), algo: "tdmpc".into(), seed: 3 };
+        let mut run = RunDir::open(&dir, id, None).unwrap();
+        // A narrow line (bound 0.4, starts within 0.2): some episodes leave it early.
+        let mut envs: Vec<LineWalk> = (0..width).map(|_| LineWalk::new(0.8, 0.4, 30)).collect();
+        let point = protocol::EvalPoint { index: 2, agent_step: 40, repeat: 1, wall_s: 0.0 };
+        let mut planner = Planner { agent, states: Vec::new(), step: 40 };
+        protocol::evaluate(&mut planner, &mut envs, 3, 5, &point, &mut run).unwrap();
+        drop(run);
+        let rows = std::fs::read_to_string(dir.join("eval.csv")).unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        rows.lines().skip(1).map(str::to_string).collect()
+    }
+
+    #[test]
+    fn batched_evaluation_equals_sequential_evaluation() {
+        tch::manual_seed(5);
+        let cfg =
+            Config { enc_dim: 16, mlp_dim: 32, latent_dim: 8, num_samples: 64, num_elites: 8, ..Config::default() };
+        let mut agent = TdMpc::new(2, 1, cfg, Device::Cpu).unwrap();
+        let sequential = evaluate_rows(&mut agent, 1, "sequential");
+        let batched = evaluate_rows(&mut agent, 4, "batched"); // a batch of 4, then one of 1
+        assert_eq!(sequential.len(), 5);
+        let lengths: Vec<&str> = sequential.iter().map(|r| r.split(',').nth(10).unwrap()).collect();
+        assert!(lengths.iter().any(|l| *l != "30"), "some episode ends early: {lengths:?}");
+        assert_eq!(sequential, batched);
     }
 }

@@ -55,6 +55,8 @@ pub struct TrainArgs {
     pub env_steps: u64,
     pub eval_every: u64,
     pub eval_episodes: usize,
+    /// Evaluation episodes run side by side (1 = one after another; same results either way).
+    pub eval_envs: usize,
     pub overrides: Vec<(String, String)>,
     pub threads: usize,
     pub out: PathBuf,
@@ -70,11 +72,19 @@ impl TrainArgs {
             env_steps,
             eval_every: EVAL_EVERY_ENV_STEPS,
             eval_episodes: EVAL_EPISODES,
+            eval_envs: EVAL_EPISODES,
             overrides: Vec::new(),
             threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
             out,
         }
     }
+}
+
+/// The evaluation envs: min(eval_envs, eval_episodes) of them, reset to each episode's seed.
+pub fn eval_envs(args: &TrainArgs, action_repeat: usize) -> Result<Vec<gym::ActionRepeat<gym::PyEnv>>> {
+    (0..args.eval_envs.clamp(1, args.eval_episodes.max(1)))
+        .map(|_| Ok(gym::make(&args.task, args.seed, Some(action_repeat))?))
+        .collect()
 }
 
 /// The manifest fields every algorithm shares; `config` is the algorithm's resolved config.

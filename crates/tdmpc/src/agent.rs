@@ -87,9 +87,9 @@ impl TdMpc {
         &self.policy
     }
 
-    /// Plan actions for a batch of observations [E, obs] at training step `step`
-    /// (agent steps); `explore` adds the planner's exploration noise.
-    pub fn act(&mut self, obs: &Tensor, state: &mut PlanState, step: usize, explore: bool) -> Plan {
+    /// Plan actions for a batch of observations [E, obs], one [`PlanState`] per row, at
+    /// training step `step` (agent steps); `explore` adds the planner's exploration noise.
+    pub fn act(&mut self, obs: &Tensor, states: &mut [PlanState], step: usize, explore: bool) -> Plan {
         let _guard = tch::no_grad_guard();
         if self.plan_kind != Kind::Float && self.planning_copy.is_none() {
             self.planning_copy = Some((self.model.detached(self.plan_kind), self.policy.detached(self.plan_kind)));
@@ -100,7 +100,7 @@ impl TdMpc {
         };
         let z = model.encode(&obs.to_device(self.device).to_kind(self.plan_kind));
         let params = PlanParams::at_step(&self.cfg, step, explore);
-        planner::plan(&Learned { model, policy, min_std: self.cfg.min_std }, &self.cfg, &z, state, params)
+        planner::plan(&Learned { model, policy, min_std: self.cfg.min_std }, &self.cfg, &z, states, params)
     }
 
     /// The kinds matrix products run in: (planning, updates).

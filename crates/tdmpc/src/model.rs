@@ -209,19 +209,34 @@ impl Policy {
     }
 
     /// tanh(pi(z)), plus N(0, std) noise clipped to +-0.3 when std > 0, kept inside [-1, 1]
-    /// (the reference's TruncatedNormal sample).
+    /// (the reference's TruncatedNormal sample); the noise comes from torch's generator.
     pub fn act(&self, z: &Tensor, std: f64) -> Tensor {
         let mu = self.pi.forward(z).tanh();
         if std <= 0.0 {
             return mu;
         }
-        let eps = (mu.randn_like() * std).clamp(-0.3, 0.3);
-        let bound = 1.0 - 1e-6;
-        // Straight-through clamp, as the reference: the gradient flows as if unclamped.
-        let x = &mu + eps;
-        let clamped = x.clamp(-bound, bound);
-        &x - x.detach() + clamped.detach()
+        let eps = mu.randn_like();
+        perturb(mu, &eps, std)
     }
+
+    /// [`Policy::act`] with the N(0, 1) draws `eps` ([.., A], f32) supplied by the caller.
+    pub fn act_with(&self, z: &Tensor, std: f64, eps: &Tensor) -> Tensor {
+        let mu = self.pi.forward(z).tanh();
+        if std <= 0.0 {
+            return mu;
+        }
+        let eps = eps.to_kind(mu.kind());
+        perturb(mu, &eps, std)
+    }
+}
+
+/// mu + clip(std * eps, +-0.3), clamped inside [-1, 1] with a straight-through gradient, as
+/// the reference's TruncatedNormal: the gradient flows as if unclamped.
+fn perturb(mu: Tensor, eps: &Tensor, std: f64) -> Tensor {
+    let bound = 1.0 - 1e-6;
+    let x = &mu + (eps * std).clamp(-0.3, 0.3);
+    let clamped = x.clamp(-bound, bound);
+    &x - x.detach() + clamped.detach()
 }
 
 /// Mean-over-the-last-dim squared error per row, [.., 1].
