@@ -32,19 +32,13 @@ venv:
 build: venv
 	cargo build --release --workspace --bins
 
-# Until the grid lands: one episode of each example task through the bridge, then a short
-# real TD-MPC run (reduced config, about 2-3 minutes on 2 cores) that learns Pendulum.
-BENCH_OUT ?= runs/bench/pendulum-tdmpc
-SMALL_TDMPC := --set seed_steps=1000 --set num_samples=64 --set num_elites=8 --set batch_size=64 \
-	--set mlp_dim=128 --set enc_dim=64 --set latent_dim=32 --set iterations=4
-
+# One episode of each example task through the bridge, then the quick suite (TD-MPC and SAC
+# on Pendulum, 2 seeds each; bench-suite/quick.toml), resumable: rerunning continues it.
 bench: setup
 	$(BIN) env-check dmc:cartpole-swingup --seed 1
 	$(BIN) env-check mw:reach-v3 --seed 1
 	$(BIN) env-check gym:Pendulum-v1 --seed 1
-	rm -rf $(BENCH_OUT)
-	$(BIN) train --task gym:Pendulum-v1 --seed 1 --env-steps 3000 --eval-every 1000 --eval-episodes 5 \
-		$(SMALL_TDMPC) --out $(BENCH_OUT)
+	$(BIN) grid bench-suite/quick.toml
 
 test: setup
 	cargo test --release --workspace --all-targets

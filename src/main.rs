@@ -70,6 +70,30 @@ enum Command {
         #[arg(long, default_value = "train")]
         suite: String,
     },
+    /// Run every cell (task x algo x seed) of a suite file, each in its own process; finished
+    /// cells are skipped and partial ones resumed, so rerunning the same command continues.
+    Grid {
+        suite: PathBuf,
+        /// Cells run at once (default: one per core).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Torch threads per cell (default: 1; see results/perf/README.md).
+        #[arg(long)]
+        threads_per_job: Option<usize>,
+        /// Discard and rerun the cells whose config changed since their results were written.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Run one cell of a suite: what `grid` runs per cell, and what a cluster array task runs.
+    Cell {
+        suite: PathBuf,
+        #[arg(long)]
+        index: usize,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+    },
+    /// Print the state of every cell of a suite, read from its run directories.
+    Status { suite: PathBuf },
     /// Time planning and updates at the default config; write a CSV of the medians.
     Perf {
         /// Tasks whose observation and action dimensions to use.
@@ -202,6 +226,39 @@ fn run(cli: Cli) -> Result<()> {
             };
             suite::run_dir::write_atomic(&out, csv(suite::perf::HEADER, &|r| r.csv()).as_bytes())?;
             suite::run_dir::write_atomic(&eval_out, csv(suite::perf::EVAL_HEADER, &|r| r.eval_csv()).as_bytes())?;
+            Ok(())
+        }
+        Command::Grid { suite, jobs, threads_per_job, force } => {
+            let suite = suite::grid::Suite::load(&suite)?;
+            gym::python::init(cli.venv.as_deref())?;
+            let (default_jobs, default_threads) = suite::grid::GridOptions::default_split();
+            let opts = suite::grid::GridOptions {
+                jobs: jobs.unwrap_or(default_jobs).max(1),
+                threads_per_job: threads_per_job.unwrap_or(default_threads).max(1),
+                force,
+                venv: cli.venv.clone(),
+            };
+            let summary = suite::grid::run(&suite, &opts)?;
+            println!("{}", suite::grid::status(&suite));
+            if summary.interrupted {
+                bail!("interrupted; rerun the same command to resume");
+            }
+            if !summary.failed.is_empty() {
+                let list: Vec<String> =
+                    summary.failed.iter().map(|(cell, error)| format!("  {cell}: {error}")).collect();
+                bail!("{} of {} cells failed:\n{}", summary.failed.len(), suite.cells().len(), list.join("\n"));
+            }
+            Ok(())
+        }
+        Command::Cell { suite, index, threads } => {
+            let suite = suite::grid::Suite::load(&suite)?;
+            gym::python::init(cli.venv.as_deref())?;
+            let mean = suite::grid::run_cell(&suite, index, threads.max(1))?;
+            println!("cell {index}: final mean return {mean:.1}");
+            Ok(())
+        }
+        Command::Status { suite } => {
+            print!("{}", suite::grid::status(&suite::grid::Suite::load(&suite)?));
             Ok(())
         }
         Command::EnvCheck { task, seed, action_repeat } => {

@@ -1,7 +1,8 @@
 //! Everything between a task and a results directory: the run-directory schema (CSV files,
 //! manifest, checkpoints), the evaluation protocol shared by all algorithms, and the
-//! training loops. Suites, executors and reports build on these.
+//! training loops, and the suites and grid that run many of them.
 
+pub mod grid;
 pub mod perf;
 pub mod protocol;
 pub mod run_dir;

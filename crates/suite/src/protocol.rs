@@ -3,8 +3,8 @@
 
 use gym::Env;
 
-use crate::Result;
 use crate::run_dir::{EvalRow, RunDir};
+use crate::{Result, SuiteError};
 
 /// Defaults: evaluate every 20,000 env steps (and at step 0 and at the end), 10 episodes.
 pub const EVAL_EVERY_ENV_STEPS: u64 = 20_000;
@@ -110,5 +110,12 @@ pub fn evaluate(
             wall_s: point.wall_s,
         })?;
     }
-    Ok(outcomes.iter().map(|o| o.ret).sum::<f64>() / episodes as f64)
+    let mean = outcomes.iter().map(|o| o.ret).sum::<f64>() / episodes as f64;
+    if !mean.is_finite() {
+        return Err(SuiteError::Invalid(format!(
+            "evaluation {} returned a non-finite mean return ({mean})",
+            point.index
+        )));
+    }
+    Ok(mean)
 }

@@ -102,6 +102,15 @@ struct Progress {
     wall_s: f64,
 }
 
+/// Check the overrides against SAC's hyperparameters, building nothing.
+pub fn check_overrides(args: &TrainArgs) -> Result<()> {
+    let (_, sb3) = split_overrides(args)?;
+    Python::attach(|py| {
+        sac_module(py)?.call_method1("parse_overrides", (sb3,)).map_err(py_err(py, "SAC overrides"))?;
+        Ok(())
+    })
+}
+
 /// Split `--set` pairs into the action repeat (ours) and SB3's hyperparameters.
 fn split_overrides(args: &TrainArgs) -> Result<(usize, Vec<(String, String)>)> {
     let mut repeat = args.task.default_action_repeat();

@@ -128,6 +128,12 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
             0
         };
         let losses = mean_stats((0..updates).map(|_| agent.update(&mut replay)));
+        if losses.iter().flatten().any(|x| !x.is_finite()) {
+            return Err(SuiteError::Invalid(format!(
+                "non-finite loss after episode {} (consistency, reward, value, pi, grad norm: {losses:?})",
+                progress.episode
+            )));
+        }
         run.append_train(&TrainRow {
             episode: progress.episode,
             env_step: progress.agent_step * repeat,

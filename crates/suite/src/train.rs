@@ -114,6 +114,7 @@ pub fn base_manifest(
         "eval_every": args.eval_every,
         "eval_episodes": args.eval_episodes,
         "config": config,
+        "config_hash": crate::grid::config_hash(args),
         "tdmpc_bench": env!("CARGO_PKG_VERSION"),
         "git_commit": option_env!("TDMPC_BENCH_GIT_COMMIT").unwrap_or("unknown"),
         "versions": versions,

@@ -1,0 +1,190 @@
+//! End-to-end runs of `tdmpc-bench grid`, `cell` and `status` on tiny suites.
+
+#![allow(clippy::unwrap_used)] // test helpers: a failure here is a test failure
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn tempdir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tdmpc-bench-grid-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A tiny suite in `dir` whose cells write under dir/runs.
+fn suite(dir: &Path, tasks: &[&str], algos: &[&str], env_steps: u64, eval_every: u64) -> PathBuf {
+    let quoted = |items: &[&str]| items.iter().map(|s| format!("{s:?}")).collect::<Vec<_>>().join(", ");
+    let text = format!(
+        r#"name = "tiny"
+tasks = [{}]
+algos = [{}]
+seeds = [1, 2]
+env_steps = {env_steps}
+eval_every = {eval_every}
+eval_episodes = 2
+out = {:?}
+
+[algo.tdmpc]
+seed_steps = 200
+num_samples = 32
+num_elites = 4
+batch_size = 32
+mlp_dim = 32
+enc_dim = 32
+latent_dim = 16
+iterations = 2
+
+[algo.sac]
+learning_starts = 200
+"#,
+        quoted(tasks),
+        quoted(algos),
+        dir.join("runs").display().to_string()
+    );
+    let path = dir.join("tiny.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn bench(args: &[&str], suite: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_tdmpc-bench"));
+    cmd.args(args).arg(suite);
+    cmd
+}
+
+fn run(args: &[&str], suite: &Path) -> Output {
+    bench(args, suite).output().unwrap()
+}
+
+fn text(out: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+fn rows(path: &Path) -> Vec<Vec<String>> {
+    std::fs::read_to_string(path).unwrap().lines().skip(1).map(|l| l.split(',').map(String::from).collect()).collect()
+}
+
+fn rows_if_any(path: &Path) -> usize {
+    std::fs::read_to_string(path).map(|t| t.lines().count().saturating_sub(1)).unwrap_or(0)
+}
+
+/// Every cell directory under dir/runs, with the eval.csv checks that no row is lost or
+/// doubled: each (env_step, episode) once, at every evaluation point of the budget.
+fn check_complete(dir: &Path, cells: usize, evals: usize) {
+    let mut seen = 0;
+    for task in std::fs::read_dir(dir.join("runs")).unwrap() {
+        for algo in std::fs::read_dir(task.unwrap().path()).unwrap() {
+            for seed in std::fs::read_dir(algo.unwrap().path()).unwrap() {
+                let cell = seed.unwrap().path();
+                assert!(cell.join("done").exists(), "{} finished", cell.display());
+                let eval = rows(&cell.join("eval.csv"));
+                let keys: HashSet<(String, String)> = eval.iter().map(|r| (r[5].clone(), r[7].clone())).collect();
+                assert_eq!((eval.len(), keys.len()), (evals * 2, evals * 2), "{}: {eval:?}", cell.display());
+                let train = rows(&cell.join("train.csv"));
+                let episodes: Vec<u64> = train.iter().map(|r| r[5].parse().unwrap()).collect();
+                assert_eq!(episodes, (0..episodes.len() as u64).collect::<Vec<_>>(), "{}", cell.display());
+                seen += 1;
+            }
+        }
+    }
+    assert_eq!(seen, cells);
+}
+
+#[test]
+fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
+    let dir = tempdir("complete");
+    let suite = suite(&dir, &["gym:Pendulum-v1"], &["tdmpc", "sac"], 400, 200);
+    let out = run(&["grid", "--jobs", "2"], &suite);
+    assert!(out.status.success(), "{}", text(&out));
+    check_complete(&dir, 4, 3);
+    let status = run(&["status"], &suite);
+    assert_eq!(text(&status).matches(" done ").count(), 4, "{}", text(&status));
+
+    let again = run(&["grid"], &suite);
+    assert!(again.status.success());
+    assert!(text(&again).contains("4 already done, 0 to run"), "{}", text(&again));
+    check_complete(&dir, 4, 3);
+
+    // A changed config is refused before anything runs, then rerun from scratch with --force.
+    let changed = std::fs::read_to_string(&suite).unwrap().replace("iterations = 2", "iterations = 1");
+    std::fs::write(&suite, changed).unwrap();
+    let refused = run(&["grid"], &suite);
+    assert!(!refused.status.success());
+    assert!(text(&refused).contains("config of 2 cell(s) changed") && text(&refused).contains("--force"));
+    let forced = run(&["grid", "--force"], &suite);
+    assert!(forced.status.success(), "{}", text(&forced));
+    assert!(text(&forced).contains("2 already done, 2 to run"), "{}", text(&forced));
+}
+
+#[test]
+fn a_killed_grid_resumes_with_no_row_lost_or_doubled() {
+    let dir = tempdir("killed");
+    let suite = suite(&dir, &["gym:Pendulum-v1"], &["tdmpc"], 1000, 200);
+    let mut grid = bench(&["grid", "--jobs", "2"], &suite).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    // SIGKILL the supervisor once both cells are well into training, past a checkpoint.
+    let cell = |s: u32| dir.join(format!("runs/gym-Pendulum-v1/tdmpc/seed_{s}"));
+    let trained = || {
+        (1..=2)
+            .filter(|&s| cell(s).join("checkpoint.ot").exists() && rows_if_any(&cell(s).join("train.csv")) >= 3)
+            .count()
+    };
+    let start = Instant::now();
+    while trained() < 2 && start.elapsed() < Duration::from_secs(300) {
+        assert!(grid.try_wait().unwrap().is_none(), "the grid ended before it could be killed");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    grid.kill().unwrap();
+    grid.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(500)); // the cells die with their supervisor
+    let status = text(&run(&["status"], &suite));
+    assert!(status.contains("partial"), "{status}");
+
+    let out = run(&["grid", "--jobs", "2"], &suite);
+    assert!(out.status.success(), "{}", text(&out));
+    check_complete(&dir, 2, 6);
+}
+
+#[test]
+fn a_failing_cell_is_reported_and_the_others_finish() {
+    let dir = tempdir("failing");
+    // CarRacing needs Box2D, which the venv lacks: making it raises inside Python.
+    let suite = suite(&dir, &["gym:CarRacing-v3", "gym:Pendulum-v1"], &["tdmpc"], 200, 200);
+    let out = run(&["grid", "--jobs", "2"], &suite);
+    assert!(!out.status.success());
+    let report = text(&out);
+    assert!(report.contains("2 of 4 cells failed"), "{report}");
+    assert!(report.contains("gym:CarRacing-v3 tdmpc seed 1") && report.contains("Box2D"), "{report}");
+    let status = text(&run(&["status"], &suite));
+    assert_eq!((status.matches(" done ").count(), status.matches(" failed ").count()), (2, 2), "{status}");
+}
+
+#[test]
+fn bad_suite_files_fail_before_any_cell_starts() {
+    let dir = tempdir("bad");
+    let good = std::fs::read_to_string(suite(&dir, &["gym:Pendulum-v1"], &["tdmpc"], 200, 200)).unwrap();
+    let path = dir.join("bad.toml");
+    let cases = [
+        (good.replace("eval_every", "eval_evry"), "unknown field `eval_evry`"),
+        (good.replace("gym:Pendulum-v1", "gym:Pendulum-v7"), "Pendulum-v1"),
+        (good.replace(r#"algos = ["tdmpc"]"#, r#"algos = ["tdmcp"]"#), "bad.toml:3:"),
+        (good.replace("iterations = 2", "iteratons = 2"), "iterations"),
+        (
+            good.replace(r#"algos = ["tdmpc"]"#, r#"algos = ["tdmpc", "sac"]"#)
+                .replace("learning_starts", "learning_start"),
+            "learning_starts",
+        ),
+    ];
+    for (text_of_suite, expected) in cases {
+        std::fs::write(&path, &text_of_suite).unwrap();
+        let out = run(&["grid"], &path);
+        assert!(!out.status.success());
+        assert!(text(&out).contains(expected), "expected {expected:?} in: {}", text(&out));
+        assert!(!dir.join("runs").exists(), "no cell started");
+    }
+    let out = run(&["cell", "--index", "7"], &dir.join("tiny.toml"));
+    assert!(text(&out).contains("no cell 7: the suite has 2 cells (0-1)"), "{}", text(&out));
+}
