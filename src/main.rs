@@ -94,6 +94,34 @@ enum Command {
     },
     /// Print the state of every cell of a suite, read from its run directories.
     Status { suite: PathBuf },
+    /// Aggregate every run under RUNS_DIR: aggregate.csv, summary.md and figures (PNG, PDF).
+    Report {
+        runs: PathBuf,
+        /// Where the report goes (default: RUNS_DIR/report).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Published curves to draw beside ours: DIR/<task>.csv (seed,step,return or step,reward,seed).
+        #[arg(long, value_name = "DIR")]
+        reference: Option<PathBuf>,
+        /// Env steps to tabulate besides the final one, e.g. --at 100000,500000.
+        #[arg(long, value_delimiter = ',')]
+        at: Vec<u64>,
+        /// Bootstrap replications for the confidence intervals.
+        #[arg(long, default_value_t = 2000)]
+        reps: usize,
+        /// Seed of the bootstrap.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Compare the runs under RUNS_DIR with a baseline's; exit 1 on a regression or a missing cell.
+    Check {
+        runs: PathBuf,
+        #[arg(long, value_name = "DIR")]
+        baseline: PathBuf,
+        /// Allowed drop, in baseline spreads (std across seeds, at least 5% of the baseline mean).
+        #[arg(long, default_value_t = 2.0)]
+        tolerance: f64,
+    },
     /// Time planning and updates at the default config; write a CSV of the medians.
     Perf {
         /// Tasks whose observation and action dimensions to use.
@@ -259,6 +287,24 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Status { suite } => {
             print!("{}", suite::grid::status(&suite::grid::Suite::load(&suite)?));
+            Ok(())
+        }
+        Command::Report { runs, out, reference, at, reps, seed } => {
+            gym::python::init(cli.venv.as_deref())?;
+            let out = out.unwrap_or_else(|| runs.join("report"));
+            let opts = suite::report::ReportOptions { out, reps: reps.max(1), seed, at_steps: at, reference };
+            for file in suite::report::report(&runs, &opts)? {
+                println!("{file}");
+            }
+            Ok(())
+        }
+        Command::Check { runs, baseline, tolerance } => {
+            let verdicts = suite::report::check(&runs, &baseline, tolerance)?;
+            print!("{}", suite::report::verdict_table(&verdicts));
+            let failed = verdicts.iter().filter(|v| !v.ok).count();
+            if failed > 0 {
+                bail!("{failed} of {} comparisons failed against {}", verdicts.len(), baseline.display());
+            }
             Ok(())
         }
         Command::EnvCheck { task, seed, action_repeat } => {

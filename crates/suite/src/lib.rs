@@ -5,6 +5,7 @@
 pub mod grid;
 pub mod perf;
 pub mod protocol;
+pub mod report;
 pub mod run_dir;
 pub mod sac_run;
 pub mod tdmpc_run;

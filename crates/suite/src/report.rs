@@ -1,0 +1,307 @@
+//! Reports and the regression gate over run directories. The runs are read and aligned here;
+//! statistics (rliable) and figures (matplotlib) are python/tdmpc_bench/report.py's.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use pyo3::prelude::*;
+use pyo3::types::PyModule;
+
+use crate::{Result, SuiteError};
+
+const MODULE: &str = "tdmpc_bench.report";
+const SOURCE: &str = include_str!("../../../python/tdmpc_bench/report.py");
+const SOURCE_PATH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tdmpc_bench/report.py");
+
+/// One run (suite, task, algo, seed).
+pub type RunKey = (String, String, String, u64);
+
+/// One evaluation of one run: its score (the mean return over the evaluation episodes, or
+/// the success rate on Meta-World) and the score normalised for aggregates across tasks
+/// (DMControl: / 1000; Meta-World: the success rate; none for Gymnasium tasks).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Score {
+    pub env_step: u64,
+    pub score: f64,
+    pub normalised: Option<f64>,
+}
+
+/// Every run under `dir` (any depth), each with its evaluations in env-step order.
+pub fn collect(dir: &Path) -> Result<BTreeMap<RunKey, Vec<Score>>> {
+    let mut files = Vec::new();
+    find_eval_csvs(dir, &mut files)?;
+    let mut runs: BTreeMap<RunKey, Vec<Score>> = BTreeMap::new();
+    let mut seen: BTreeMap<RunKey, PathBuf> = BTreeMap::new();
+    for path in files {
+        for (key, scores) in read_eval_csv(&path)? {
+            if let Some(other) = seen.insert(key.clone(), path.clone()) {
+                return Err(SuiteError::Invalid(format!(
+                    "two run directories hold {} / {} / {} seed {}: {} and {}",
+                    key.0,
+                    key.1,
+                    key.2,
+                    key.3,
+                    other.display(),
+                    path.display()
+                )));
+            }
+            runs.insert(key, scores);
+        }
+    }
+    if runs.is_empty() {
+        return Err(SuiteError::Invalid(format!("{}: no eval.csv with any evaluation under it", dir.display())));
+    }
+    Ok(runs)
+}
+
+fn find_eval_csvs(dir: &Path, files: &mut Vec<PathBuf>) -> Result<()> {
+    let entries = std::fs::read_dir(dir).map_err(|source| SuiteError::Io { path: dir.into(), source })?;
+    let mut paths: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    paths.sort();
+    for path in paths {
+        if path.is_dir() {
+            find_eval_csvs(&path, files)?;
+        } else if path.file_name().is_some_and(|n| n == "eval.csv") {
+            files.push(path);
+        }
+    }
+    Ok(())
+}
+
+/// Per-episode rows -> one score per (run, env step).
+fn read_eval_csv(path: &Path) -> Result<BTreeMap<RunKey, Vec<Score>>> {
+    let text = std::fs::read_to_string(path).map_err(|source| SuiteError::Io { path: path.into(), source })?;
+    // (run, env_step) -> (sum of returns, episodes, successes, episodes with a success flag)
+    let mut sums: BTreeMap<(RunKey, u64), (f64, u64, u64, u64)> = BTreeMap::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        let bad = |what: &str| SuiteError::Invalid(format!("{}:{}: {what}: {line:?}", path.display(), n + 1));
+        let cols: Vec<&str> = line.split(',').collect();
+        if cols.len() != 12 {
+            return Err(bad("expected the 12 columns of eval.csv"));
+        }
+        let seed = cols[4].parse().map_err(|_| bad("seed is not an integer"))?;
+        let env_step = cols[5].parse().map_err(|_| bad("env_step is not an integer"))?;
+        let ret: f64 = cols[8].parse().map_err(|_| bad("return is not a number"))?;
+        let key = ((cols[1].to_string(), cols[2].to_string(), cols[3].to_string(), seed), env_step);
+        let entry = sums.entry(key).or_default();
+        entry.0 += ret;
+        entry.1 += 1;
+        if !cols[9].is_empty() {
+            entry.2 += u64::from(cols[9] == "1");
+            entry.3 += 1;
+        }
+    }
+    let mut runs: BTreeMap<RunKey, Vec<Score>> = BTreeMap::new();
+    for ((key, env_step), (sum, episodes, successes, flagged)) in sums {
+        let mean = sum / episodes as f64;
+        let success_rate = (flagged > 0).then(|| successes as f64 / flagged as f64);
+        let (score, normalised) = match key.1.split(':').next() {
+            Some("mw") => (success_rate.unwrap_or(0.0), success_rate.or(Some(0.0))),
+            Some("dmc") => (mean, Some(mean / 1000.0)),
+            _ => (mean, None),
+        };
+        runs.entry(key).or_default().push(Score { env_step, score, normalised });
+    }
+    Ok(runs)
+}
+
+/// What `report` writes besides the run data.
+#[derive(Debug, Clone)]
+pub struct ReportOptions {
+    pub out: PathBuf,
+    /// Bootstrap replications and the seed of their generator (recorded in aggregate.csv).
+    pub reps: usize,
+    pub seed: u64,
+    /// Env steps to tabulate besides each run's final one.
+    pub at_steps: Vec<u64>,
+    /// A directory of published curves, `<task>.csv` (e.g. cartpole-swingup.csv for
+    /// dmc:cartpole-swingup).
+    pub reference: Option<PathBuf>,
+}
+
+/// `tdmpc-bench report`: aggregate.csv, aggregate_tasks.csv, summary.md and the figures.
+/// Returns the files written.
+pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Vec<String>> {
+    let runs = collect(runs_dir)?;
+    let records: Vec<(String, String, String, u64, u64, f64, Option<f64>)> = runs
+        .iter()
+        .flat_map(|((suite, task, algo, seed), scores)| {
+            scores
+                .iter()
+                .map(move |s| (suite.clone(), task.clone(), algo.clone(), *seed, s.env_step, s.score, s.normalised))
+        })
+        .collect();
+    let tasks: Vec<String> = runs.keys().map(|k| k.1.clone()).collect();
+    Python::attach(|py| {
+        let module = report_module(py)?;
+        let published = pyo3::types::PyDict::new(py);
+        if let Some(dir) = &opts.reference {
+            for (task, file) in reference_files(dir, &tasks)? {
+                let curve = module
+                    .call_method1("read_published", (file.to_string_lossy().to_string(),))
+                    .map_err(py_err(py, "reading a published curve"))?;
+                published.set_item(task, curve).map_err(py_err(py, "reading a published curve"))?;
+            }
+        }
+        let out = opts.out.to_string_lossy().to_string();
+        module
+            .call_method1("build", (records, out, opts.reps, opts.seed, opts.at_steps.clone(), published))
+            .and_then(|written| written.extract())
+            .map_err(py_err(py, "building the report"))
+    })
+}
+
+/// (task id, file) for each published curve file in `dir` that names a task of these runs:
+/// `<name>.csv` matches the task `<name>` or `<family>:<name>`.
+fn reference_files(dir: &Path, tasks: &[String]) -> Result<Vec<(String, PathBuf)>> {
+    let entries = std::fs::read_dir(dir).map_err(|source| SuiteError::Io { path: dir.into(), source })?;
+    let mut found = Vec::new();
+    for path in entries.filter_map(|e| e.ok().map(|e| e.path())) {
+        let Some(stem) =
+            path.file_stem().and_then(|s| s.to_str()).filter(|_| path.extension().is_some_and(|e| e == "csv"))
+        else {
+            continue;
+        };
+        for task in tasks {
+            if (task == stem || task.split_once(':').is_some_and(|(_, name)| name == stem))
+                && !found.iter().any(|(t, _): &(String, PathBuf)| t == task)
+            {
+                found.push((task.clone(), path.clone()));
+            }
+        }
+    }
+    if found.is_empty() {
+        return Err(SuiteError::Invalid(format!(
+            "{}: no published curve named after a task of these runs (expected e.g. {}.csv)",
+            dir.display(),
+            tasks.first().and_then(|t| t.split_once(':')).map_or("cartpole-swingup", |(_, n)| n)
+        )));
+    }
+    Ok(found)
+}
+
+fn report_module(py: Python<'_>) -> Result<Bound<'_, PyModule>> {
+    match py.import(MODULE) {
+        Ok(module) => Ok(module),
+        Err(_) => Ok(gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?),
+    }
+}
+
+fn py_err<'a>(py: Python<'a>, context: &'a str) -> impl FnOnce(PyErr) -> SuiteError + 'a {
+    move |e| SuiteError::Gym(gym::python::to_error(py, e, context))
+}
+
+/// One line of `check`'s table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Verdict {
+    pub task: String,
+    pub algo: String,
+    pub metric: &'static str,
+    pub baseline: f64,
+    pub spread: f64,
+    pub new: Option<f64>,
+    pub ok: bool,
+}
+
+/// Final score and area under the curve (the mean score over the evaluation steps, by the
+/// trapezoid rule) of one run, up to env step `last`.
+fn final_and_auc(scores: &[Score], last: u64) -> Option<(f64, f64)> {
+    let upto: Vec<&Score> = scores.iter().filter(|s| s.env_step <= last).collect();
+    let final_score = upto.iter().find(|s| s.env_step == last)?.score;
+    let auc = match upto.as_slice() {
+        [only] => only.score,
+        many => {
+            let area: f64 =
+                many.windows(2).map(|w| (w[1].env_step - w[0].env_step) as f64 * (w[0].score + w[1].score) / 2.0).sum();
+            area / (last - many[0].env_step) as f64
+        }
+    };
+    Some((final_score, auc))
+}
+
+fn mean_std(xs: &[f64]) -> (f64, f64) {
+    let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+    let var =
+        if xs.len() > 1 { xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (xs.len() - 1) as f64 } else { 0.0 };
+    (mean, var.sqrt())
+}
+
+/// `tdmpc-bench check`: for every (task, algo) of the baseline, the new runs' mean final
+/// score and area under the curve against the baseline's: a regression is a new mean more
+/// than `tolerance` spreads below the baseline mean, where the spread is the std across the
+/// baseline's seeds, floored at 5% of the baseline mean's magnitude (so that a baseline with
+/// identical seeds does not turn float noise into failures). Missing cells fail too.
+pub fn check(runs_dir: &Path, baseline_dir: &Path, tolerance: f64) -> Result<Vec<Verdict>> {
+    let (new, baseline) = (collect(runs_dir)?, collect(baseline_dir)?);
+    let mut groups: BTreeMap<(String, String), Vec<(u64, &Vec<Score>)>> = BTreeMap::new();
+    for ((_, task, algo, seed), scores) in &baseline {
+        groups.entry((task.clone(), algo.clone())).or_default().push((*seed, scores));
+    }
+    let mut verdicts = Vec::new();
+    for ((task, algo), seeds) in groups {
+        let last = seeds.iter().filter_map(|(_, s)| s.last().map(|s| s.env_step)).max().unwrap_or(0);
+        let base: Vec<(f64, f64)> = seeds.iter().filter_map(|(_, s)| final_and_auc(s, last)).collect();
+        let fresh: Vec<(f64, f64)> = new
+            .iter()
+            .filter(|((_, t, a, _), _)| *t == task && *a == algo)
+            .filter_map(|(_, s)| final_and_auc(s, last))
+            .collect();
+        for (metric, pick) in [("final", 0usize), ("auc", 1)] {
+            let value = |pair: &(f64, f64)| if pick == 0 { pair.0 } else { pair.1 };
+            let (mean, std) = mean_std(&base.iter().map(value).collect::<Vec<_>>());
+            let spread = std.max(0.05 * mean.abs());
+            let now = (!fresh.is_empty()).then(|| mean_std(&fresh.iter().map(value).collect::<Vec<_>>()).0);
+            let ok = now.is_some_and(|n| n >= mean - tolerance * spread);
+            verdicts.push(Verdict {
+                task: task.clone(),
+                algo: algo.clone(),
+                metric,
+                baseline: mean,
+                spread,
+                new: now,
+                ok,
+            });
+        }
+    }
+    Ok(verdicts)
+}
+
+/// The table `check` prints.
+pub fn verdict_table(verdicts: &[Verdict]) -> String {
+    let mut text = format!(
+        "{:<28} {:<6} {:<6} {:>18} {:>10} {:>10}  verdict\n",
+        "task", "algo", "metric", "baseline (spread)", "new", "delta"
+    );
+    for v in verdicts {
+        let (new, delta) = match v.new {
+            Some(n) => (format!("{n:.1}"), format!("{:+.1}", n - v.baseline)),
+            None => ("-".into(), "-".into()),
+        };
+        let verdict = match (v.ok, v.new) {
+            (true, _) => "ok",
+            (false, None) => "MISSING",
+            (false, Some(_)) => "REGRESSION",
+        };
+        text += &format!(
+            "{:<28} {:<6} {:<6} {:>18} {new:>10} {delta:>10}  {verdict}\n",
+            v.task,
+            v.algo,
+            v.metric,
+            format!("{:.1} ({:.1})", v.baseline, v.spread)
+        );
+    }
+    text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_area_under_the_curve_is_the_mean_score_by_the_trapezoid_rule() {
+        let curve = [(0, 0.0), (10, 10.0), (20, 10.0)].map(|(e, s)| Score { env_step: e, score: s, normalised: None });
+        assert_eq!(final_and_auc(&curve, 20), Some((10.0, 7.5)));
+        assert_eq!(final_and_auc(&curve, 10), Some((10.0, 5.0)));
+        assert_eq!(final_and_auc(&curve, 15), None, "no evaluation at 15");
+    }
+}

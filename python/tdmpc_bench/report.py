@@ -1,0 +1,396 @@
+"""Statistics (rliable) and figures (matplotlib) of `tdmpc-bench report`.
+
+The binary reads the run directories, aligns the evaluation grids and hands over one record
+per (suite, task, algo, seed, env_step): the score (mean return, or success rate for
+Meta-World) and the normalised score (DMControl: return / 1000; Meta-World: success rate;
+None where the task has no standard normalisation). Everything here works on those records.
+"""
+
+import csv
+import math
+import os
+import warnings
+from collections import defaultdict
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from rliable import library as rly  # noqa: E402
+from rliable import metrics  # noqa: E402
+
+# rliable 1.2 seeds arch's bootstrap through random_state, which arch 7.2 accepts with a warning.
+warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+
+# One colour per algorithm, the same in every figure.
+COLOURS = {"tdmpc": "#1f77b4", "sac": "#ff7f0e"}
+LABELS = {"tdmpc": "TD-MPC (ours)", "sac": "SAC (SB3)"}
+PUBLISHED_COLOUR = "#444444"
+
+
+# Env steps on axes as 0, 20k, 1M.
+STEPS = matplotlib.ticker.FuncFormatter(
+    lambda x, _: f"{x / 1e6:g}M" if x >= 1e6 else (f"{x / 1e3:g}k" if x >= 1e3 else f"{x:g}")
+)
+
+
+def _ordered(algos):
+    """TD-MPC first, then the baselines, so legends read the same everywhere."""
+    return sorted(algos, key=lambda a: (a != "tdmpc", a))
+
+
+def _colour(algo):
+    return COLOURS.get(algo, "#2ca02c")
+
+
+def _label(algo):
+    return LABELS.get(algo, algo)
+
+
+def _interval(scores, func, reps, seed):
+    """Point estimate and 95% stratified-bootstrap CI of func over a [runs, tasks] matrix, or
+    over a list of per-task run vectors (tasks with different numbers of runs)."""
+    point, interval = rly.get_interval_estimates(
+        {"x": scores}, func, reps=reps, random_state=np.random.RandomState(seed)
+    )
+    return np.asarray(point["x"]), np.asarray(interval["x"])
+
+
+def _pooled(func):
+    """A metric over per-task run vectors of unequal length (rliable's independent bootstrap)."""
+    return lambda *tasks: func(tasks)
+
+
+def _mean_of_task_means(tasks):
+    return float(np.mean([np.mean(t) for t in tasks]))
+
+
+def _iqm(tasks):
+    return float(metrics.aggregate_iqm(np.concatenate([np.ravel(t) for t in tasks])[:, None]))
+
+
+def _optimality_gap(tasks):
+    return float(np.mean([1.0 - np.mean(np.minimum(t, 1.0)) for t in tasks]))
+
+
+def _median_of_task_means(tasks):
+    return float(np.median([np.mean(t) for t in tasks]))
+
+
+AGGREGATES = {
+    "iqm": _iqm,
+    "mean": _mean_of_task_means,
+    "median": _median_of_task_means,
+    "optimality_gap": _optimality_gap,
+}
+
+
+def _group(records):
+    """(suite, task, algo) -> {env_step: {seed: (score, normalised)}}."""
+    runs = defaultdict(lambda: defaultdict(dict))
+    for suite, task, algo, seed, step, score, normalised in records:
+        runs[(suite, task, algo)][step][seed] = (score, normalised)
+    return runs
+
+
+def _fmt(x, digits=1):
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def build(records, out, reps, seed, at_steps, published):
+    """Write aggregate.csv, aggregate_tasks.csv, summary.md and the figures into `out`.
+
+    published: {task: {step: [return per seed]}} from --reference, possibly empty.
+    Returns the list of files written.
+    """
+    os.makedirs(out, exist_ok=True)
+    runs = _group(records)
+    written = []
+
+    # Per (suite, task, algo, env_step): statistics over the seeds that reached that step.
+    per_task = []
+    for (suite, task, algo), steps in sorted(runs.items()):
+        for step in sorted(steps):
+            scores = np.array([s for s, _ in steps[step].values()], dtype=float)
+            stats = lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)])  # noqa: E731
+            (mean, iqm), ci = _interval(scores[:, None], stats, reps, seed)
+            per_task.append(
+                {
+                    "suite": suite,
+                    "task": task,
+                    "algo": algo,
+                    "env_step": step,
+                    "n_seeds": len(scores),
+                    "mean": mean,
+                    "std": float(np.std(scores, ddof=1)) if len(scores) > 1 else 0.0,
+                    "median": float(np.median(scores)),
+                    "iqm": iqm,
+                    "mean_ci_low": ci[0][0],
+                    "mean_ci_high": ci[1][0],
+                    "iqm_ci_low": ci[0][1],
+                    "iqm_ci_high": ci[1][1],
+                    "ci_reps": reps,
+                    "ci_seed": seed,
+                }
+            )
+    written.append(_write_csv(os.path.join(out, "aggregate.csv"), per_task))
+
+    # Across tasks, normalised: per (suite, algo, env_step), over the tasks that have a
+    # normalisation and at least one seed at that step; n_tasks says how many.
+    across = []
+    by_algo = defaultdict(lambda: defaultdict(dict))  # (suite, algo) -> step -> task -> [normalised]
+    for (suite, task, algo), steps in runs.items():
+        for step, seeds in steps.items():
+            normalised = [n for _, n in seeds.values() if n is not None]
+            if normalised:
+                by_algo[(suite, algo)][step][task] = np.array(normalised, dtype=float)
+    tasks_of = {key: set().union(*[set(t) for t in steps.values()]) for key, steps in by_algo.items()}
+    for (suite, algo), steps in sorted(by_algo.items()):
+        for step in sorted(steps):
+            tasks = [steps[step][t] for t in sorted(steps[step])]
+            funcs = list(AGGREGATES.values())
+            point, ci = _interval(tasks, lambda *t: np.array([f(t) for f in funcs]), reps, seed)
+            row = {"suite": suite, "algo": algo, "env_step": step, "n_tasks": len(tasks),
+                   "of_tasks": len(tasks_of[(suite, algo)]), "n_runs": int(sum(len(t) for t in tasks))}
+            for i, name in enumerate(AGGREGATES):
+                row[name] = point[i]
+                row[f"{name}_ci_low"], row[f"{name}_ci_high"] = ci[0][i], ci[1][i]
+            row["ci_reps"], row["ci_seed"] = reps, seed
+            across.append(row)
+    if across:
+        written.append(_write_csv(os.path.join(out, "aggregate_tasks.csv"), across))
+
+    improvement = _probability_of_improvement(runs, reps, seed)
+    written += _figures(runs, per_task, across, improvement, published, reps, seed, out)
+    written.append(_summary(runs, per_task, across, improvement, published, at_steps, reps, seed, out))
+    return written
+
+
+def _write_csv(path, rows):
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    return path
+
+
+def _probability_of_improvement(runs, reps, seed):
+    """P(TD-MPC > SAC) per suite, averaged over the tasks both ran, each task compared at the
+    last env step that both algorithms evaluated, with its CI: {suite: (point, low, high,
+    [(task, step)])}. Scale-free, so raw scores serve for every task."""
+    result = {}
+    for suite in sorted({s for s, _, _ in runs}):
+        xs, ys, compared = [], [], []
+        for task in sorted({t for s, t, _ in runs if s == suite}):
+            x, y = runs.get((suite, task, "tdmpc")), runs.get((suite, task, "sac"))
+            common = sorted(set(x or {}) & set(y or {}))
+            if not common:
+                continue
+            step = common[-1]
+            xs.append(np.array([sc for sc, _ in x[step].values()], dtype=float))
+            ys.append(np.array([sc for sc, _ in y[step].values()], dtype=float))
+            compared.append((task, step))
+        if not compared:
+            continue
+        n = len(compared)
+
+        def prob(*arrays):
+            per_task = [metrics.probability_of_improvement(a[:, None], b[:, None]) for a, b in zip(arrays[:n], arrays[n:])]
+            return np.array([np.mean(per_task)])
+
+        point, ci = _interval(xs + ys, prob, reps, seed)
+        result[suite] = (float(point[0]), float(ci[0][0]), float(ci[1][0]), compared)
+    return result
+
+
+def _figures(runs, per_task, across, improvement, published, reps, seed, out):
+    written = []
+    plt.rcParams.update({"font.size": 10, "axes.spines.top": False, "axes.spines.right": False})
+    for suite in sorted({s for s, _, _ in runs}):
+        tasks = sorted({t for s, t, _ in runs if s == suite})
+        cols = min(3, len(tasks))
+        rows_n = math.ceil(len(tasks) / cols)
+        fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
+        for ax, task in zip(axes.flat, tasks):
+            for algo in _ordered({a for s, t, a in runs if (s, t) == (suite, task)}):
+                rows = [r for r in per_task if (r["suite"], r["task"], r["algo"]) == (suite, task, algo)]
+                x = np.array([r["env_step"] for r in rows])
+                ax.plot(x, [r["mean"] for r in rows], color=_colour(algo), lw=2, marker="o", ms=3,
+                        label=f"{_label(algo)} (n={max(r['n_seeds'] for r in rows)})")
+                ax.fill_between(x, [r["mean_ci_low"] for r in rows], [r["mean_ci_high"] for r in rows],
+                                color=_colour(algo), alpha=0.2, lw=0)
+            ref = published.get(task)
+            if ref:
+                # Only over the range our runs cover: the published curves may run longer.
+                reach = max(st for (s, t, _), steps in runs.items() if (s, t) == (suite, task) for st in steps)
+                steps = [st for st in sorted(ref) if st <= reach]
+                ax.plot(steps, [np.mean(ref[s]) for s in steps], ls="--", color=PUBLISHED_COLOUR, lw=1.5,
+                        label=f"TD-MPC published (n={max(len(v) for v in ref.values())})")
+            ax.set_title(task)
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel("success rate" if task.startswith("mw:") else "episode return")
+            ax.xaxis.set_major_formatter(STEPS)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8, frameon=False)
+        for ax in list(axes.flat)[len(tasks):]:
+            ax.axis("off")
+        fig.suptitle(f"{suite}: mean and 95% bootstrap CI over seeds")
+        written += _save(fig, out, f"curves_{suite}")
+
+        suite_rows = [r for r in across if r["suite"] == suite]
+        if suite_rows:
+            fig, ax = plt.subplots(figsize=(5, 3.5))
+            for algo in _ordered({r["algo"] for r in suite_rows}):
+                rows = [r for r in suite_rows if r["algo"] == algo]
+                x = [r["env_step"] for r in rows]
+                ax.plot(x, [r["iqm"] for r in rows], color=_colour(algo), lw=2,
+                        label=f"{_label(algo)} ({rows[-1]['n_tasks']} tasks)")
+                ax.fill_between(x, [r["iqm_ci_low"] for r in rows], [r["iqm_ci_high"] for r in rows],
+                                color=_colour(algo), alpha=0.2, lw=0)
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel("normalised IQM score")
+            ax.set_title(f"{suite}: IQM across tasks and seeds, 95% CI")
+            ax.xaxis.set_major_formatter(STEPS)
+            ax.grid(alpha=0.3)
+            ax.legend(frameon=False)
+            written += _save(fig, out, f"aggregate_iqm_{suite}")
+            written += _performance_profile(runs, suite, reps, seed, out)
+
+        if suite in improvement:
+            p, low, high, compared = improvement[suite]
+            n = len(compared)
+            fig, ax = plt.subplots(figsize=(7, 2.2))
+            ax.barh([0], [high - low], left=[low], height=0.5, color=_colour("tdmpc"), alpha=0.6)
+            ax.plot([p, p], [-0.25, 0.25], color="black", lw=2)
+            ax.axvline(0.5, ls=":", color="gray")
+            ax.set_xlim(0, 1)
+            ax.set_yticks([0], [f"{_label('tdmpc')} > {_label('sac')}"])
+            ax.set_xlabel(f"P(X > Y), 95% CI; {n} task(s), each at the last step both evaluated")
+            ax.set_title(f"{suite}: probability of improvement")
+            written += _save(fig, out, f"probability_of_improvement_{suite}")
+    return written
+
+
+def _performance_profile(runs, suite, reps, seed, out):
+    """Fraction of runs above each normalised score tau, at the final step."""
+    algos = _ordered({a for s, _, a in runs if s == suite})
+    taus = np.linspace(0.0, 1.0, 101)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    drawn = False
+    for algo in algos:
+        tasks = []
+        for (s, task, a), steps in runs.items():
+            if (s, a) == (suite, algo):
+                normalised = [n for _, n in steps[max(steps)].values() if n is not None]
+                if normalised:
+                    tasks.append(np.array(normalised, dtype=float))
+        if not tasks:
+            continue
+        # rliable's score distribution (the share of runs above tau), per task and then averaged
+        # over tasks, so that tasks with fewer runs still count once; CIs by its bootstrap.
+        def profile_of(*per_task):
+            return np.array([np.mean([np.mean(t > tau) for t in per_task]) for tau in taus])
+
+        point, ci = _interval(tasks, profile_of, reps, seed)
+        profile, ci = {algo: point}, {algo: ci}
+        ax.plot(taus, profile[algo], color=_colour(algo), lw=2, label=_label(algo))
+        ax.fill_between(taus, ci[algo][0], ci[algo][1], color=_colour(algo), alpha=0.2, lw=0)
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return []
+    ax.set_xlabel(r"normalised score $\tau$")
+    ax.set_ylabel(r"fraction of runs with score > $\tau$")
+    ax.set_title(f"{suite}: performance profile, final evaluations")
+    ax.grid(alpha=0.3)
+    ax.legend(frameon=False)
+    return _save(fig, out, f"performance_profile_{suite}")
+
+
+def _save(fig, out, stem):
+    fig.tight_layout()
+    paths = [os.path.join(out, f"{stem}.{ext}") for ext in ("png", "pdf")]
+    for path in paths:
+        fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return paths
+
+
+def _summary(runs, per_task, across, improvement, published, at_steps, reps, seed, out):
+    lines = ["# Benchmark report", ""]
+    lines.append(
+        f"Scores: mean over evaluation episodes of each seed (Meta-World: success rate). Spread over seeds: "
+        f"mean ± std, IQM, and 95% stratified-bootstrap CIs (rliable, {reps} reps, seed {seed}). "
+        "Normalised: DMControl return / 1000, Meta-World success rate; tasks without a standard "
+        "normalisation (Gymnasium) enter no aggregate across tasks."
+    )
+    lines.append("")
+    for suite in sorted({s for s, _, _ in runs}):
+        lines += [f"## {suite}", ""]
+        header = "| task | algo | env step | n seeds | mean ± std | IQM | 95% CI (mean) |"
+        if published:
+            header += " TD-MPC published (mean, n) |"
+        lines += [header, "|" + "---|" * (header.count("|") - 1)]
+        for (s, task, algo), steps in sorted(runs.items()):
+            if s != suite:
+                continue
+            final = max(steps)
+            chosen = sorted({st for st in at_steps if st in steps} | {final})
+            for step in chosen:
+                r = next(r for r in per_task if (r["suite"], r["task"], r["algo"], r["env_step"]) == (suite, task, algo, step))
+                row = (f"| {task} | {algo} | {step}{' (final)' if step == final else ''} | {r['n_seeds']} | "
+                       f"{_fmt(r['mean'])} ± {_fmt(r['std'])} | {_fmt(r['iqm'])} | "
+                       f"[{_fmt(r['mean_ci_low'])}, {_fmt(r['mean_ci_high'])}] |")
+                if published:
+                    ref = published.get(task, {}).get(step)
+                    row += f" {_fmt(float(np.mean(ref)))} ({len(ref)}) |" if ref else " - |"
+                lines.append(row)
+        lines.append("")
+        suite_rows = [r for r in across if r["suite"] == suite]
+        if suite_rows:
+            lines += ["Across tasks (normalised), at each algorithm's final evaluation step:", "",
+                      "| algo | env step | tasks | runs | IQM [95% CI] | mean [95% CI] | optimality gap [95% CI] |",
+                      "|---|---|---|---|---|---|---|"]
+            for algo in sorted({r["algo"] for r in suite_rows}):
+                r = max((r for r in suite_rows if r["algo"] == algo), key=lambda r: r["env_step"])
+                cells = [f"{_fmt(r[m], 3)} [{_fmt(r[m + '_ci_low'], 3)}, {_fmt(r[m + '_ci_high'], 3)}]"
+                         for m in ("iqm", "mean", "optimality_gap")]
+                lines.append(f"| {algo} | {r['env_step']} | {r['n_tasks']} of {r['of_tasks']} | {r['n_runs']} | "
+                             + " | ".join(cells) + " |")
+            lines.append("")
+        if suite in improvement:
+            p, low, high, compared = improvement[suite]
+            at = ", ".join(f"{t} at {st}" for t, st in compared)
+            lines += [f"P(TD-MPC > SAC): {p:.3f} [95% CI {low:.3f}, {high:.3f}], over {len(compared)} task(s), "
+                      f"each at the last step both evaluated ({at}).", ""]
+        lines += ["Coverage (seeds per evaluation step; a step with fewer seeds than the run has is marked):", ""]
+        for (s, task, algo), steps in sorted(runs.items()):
+            if s != suite:
+                continue
+            seeds = sorted(set().union(*[set(v) for v in steps.values()]))
+            marks = [f"{st}: {len(v)}" + ("" if len(v) == len(seeds) else f" (missing seeds {sorted(set(seeds) - set(v))})")
+                     for st, v in sorted(steps.items())]
+            lines.append(f"- {task} / {algo}: seeds {seeds}; " + ", ".join(marks))
+        lines.append("")
+    path = os.path.join(out, "summary.md")
+    with open(path, "w") as f:
+        f.write("\n".join(lines))
+    return path
+
+
+def read_published(path):
+    """A published curve file -> {step: [value per seed]}: the TD-MPC format (seed,step,return)
+    or the TD-MPC2 format (step,reward,seed or step,success,seed)."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        columns = set(reader.fieldnames or [])
+        value = next((c for c in ("return", "reward", "success") if c in columns), None)
+        if value is None or not {"step", "seed"} <= columns:
+            raise ValueError(f"{path}: expected columns seed,step,return or step,reward|success,seed; got {sorted(columns)}")
+        curve = defaultdict(list)
+        for row in reader:
+            scale = 100.0 if value == "success" and float(row[value]) > 1.0 else 1.0  # TD-MPC2 success in %
+            curve[int(float(row["step"]))].append(float(row[value]) / scale)
+    return dict(curve)

@@ -1,0 +1,178 @@
+//! End-to-end runs of `tdmpc-bench report` and `check` on synthetic run directories.
+
+#![allow(clippy::unwrap_used)] // test helpers: a failure here is a test failure
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn tempdir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tdmpc-bench-report-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// One run directory whose evaluations (two episodes each) score `returns[i]` at `steps[i]`.
+fn write_run(root: &Path, task: &str, algo: &str, seed: u64, steps: &[u64], returns: &[f64]) {
+    let dir = root.join(task.replace(':', "-")).join(algo).join(format!("seed_{seed}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut text =
+        String::from("schema,suite,task,algo,seed,env_step,agent_step,episode,return,success,length,wall_s\n");
+    for (step, ret) in steps.iter().zip(returns) {
+        for episode in 0..2 {
+            text += &format!("1,synthetic,{task},{algo},{seed},{step},{step},{episode},{ret},,1000,0.0\n");
+        }
+    }
+    std::fs::write(dir.join("eval.csv"), text).unwrap();
+}
+
+fn bench(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_tdmpc-bench")).args(args).output().unwrap()
+}
+
+fn text(out: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+/// CSV rows as header -> value maps.
+fn table(path: &Path) -> Vec<HashMap<String, String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    lines.map(|l| header.iter().cloned().zip(l.split(',').map(String::from)).collect()).collect()
+}
+
+fn number(row: &HashMap<String, String>, column: &str) -> f64 {
+    row[column].parse().unwrap()
+}
+
+/// rliable's own test matrices (tests/rliable/metrics_test.py), runs x tasks, as DMControl
+/// returns (x 1000, so the normalised scores are the matrices themselves): X for tdmpc, Y for
+/// sac. rliable asserts: X has median, mean and IQM 1.5; Y 2, 2 and 2; P(X > Y) = 1/3.
+fn rliable_fixture(root: &Path) {
+    let x = [[1.0, 2.0], [2.0, 2.0], [1.0, 1.0], [2.0, 1.0]];
+    let y = [[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]];
+    let tasks = ["dmc:cartpole-swingup", "dmc:cup-catch"];
+    for (algo, runs) in [("tdmpc", &x[..]), ("sac", &y[..])] {
+        for (seed, run) in runs.iter().enumerate() {
+            for (task, score) in tasks.iter().zip(run) {
+                write_run(root, task, algo, seed as u64 + 1, &[0, 1000], &[0.0, score * 1000.0]);
+            }
+        }
+    }
+}
+
+#[test]
+fn aggregates_match_rliables_published_test_values_and_the_figures_are_written() {
+    let dir = tempdir("golden");
+    let runs = dir.join("runs");
+    rliable_fixture(&runs);
+    let out = dir.join("report");
+    let result = bench(&["report", runs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--reps", "300"]);
+    assert!(result.status.success(), "{}", text(&result));
+
+    let across = table(&out.join("aggregate_tasks.csv"));
+    let at_final = |algo: &str| across.iter().find(|r| r["algo"] == algo && r["env_step"] == "1000").unwrap().clone();
+    let (x, y) = (at_final("tdmpc"), at_final("sac"));
+    for (metric, want_x, want_y) in [("median", 1.5, 2.0), ("mean", 1.5, 2.0), ("iqm", 1.5, 2.0)] {
+        assert!((number(&x, metric) - want_x).abs() < 1e-9, "tdmpc {metric}: {x:?}");
+        assert!((number(&y, metric) - want_y).abs() < 1e-9, "sac {metric}: {y:?}");
+    }
+    assert_eq!((x["n_tasks"].as_str(), x["n_runs"].as_str(), x["ci_reps"].as_str()), ("2", "8", "300"));
+    assert!(number(&x, "iqm_ci_low") <= 1.5 && number(&x, "iqm_ci_high") >= 1.5);
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(summary.contains("P(TD-MPC > SAC): 0.333"), "{summary}");
+
+    let per_task = table(&out.join("aggregate.csv"));
+    let row = per_task
+        .iter()
+        .find(|r| r["task"] == "dmc:cartpole-swingup" && r["algo"] == "tdmpc" && r["env_step"] == "1000")
+        .unwrap();
+    assert_eq!(row["n_seeds"], "4");
+    for (column, want) in [("mean", 1500.0), ("median", 1500.0), ("iqm", 1500.0), ("std", 577.350269)] {
+        assert!((number(row, column) - want).abs() < 1e-3, "{column}: {row:?}");
+    }
+
+    for stem in [
+        "curves_synthetic",
+        "aggregate_iqm_synthetic",
+        "performance_profile_synthetic",
+        "probability_of_improvement_synthetic",
+    ] {
+        let png = std::fs::read(out.join(format!("{stem}.png"))).unwrap();
+        assert!(png.len() > 1000 && png.starts_with(b"\x89PNG\r\n\x1a\n"), "{stem}.png is a PNG");
+        let pdf = std::fs::read(out.join(format!("{stem}.pdf"))).unwrap();
+        assert!(pdf.len() > 1000 && pdf.starts_with(b"%PDF"), "{stem}.pdf is a PDF");
+    }
+}
+
+#[test]
+fn misaligned_grids_and_missing_seeds_are_reported_not_dropped() {
+    let dir = tempdir("misaligned");
+    let runs = dir.join("runs");
+    let task = "dmc:cartpole-swingup";
+    write_run(&runs, task, "tdmpc", 1, &[0, 500, 1000], &[0.0, 400.0, 800.0]);
+    write_run(&runs, task, "tdmpc", 2, &[0, 500, 1000], &[0.0, 500.0, 900.0]);
+    write_run(&runs, task, "tdmpc", 3, &[0, 1000], &[0.0, 700.0]); // another eval grid
+    write_run(&runs, task, "tdmpc", 4, &[0, 500], &[0.0, 300.0]); // stopped early
+    let out = dir.join("report");
+    let result = bench(&["report", runs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--reps", "100"]);
+    assert!(result.status.success(), "{}", text(&result));
+    let seeds: Vec<(String, String)> =
+        table(&out.join("aggregate.csv")).iter().map(|r| (r["env_step"].clone(), r["n_seeds"].clone())).collect();
+    let want = [("0", "4"), ("500", "3"), ("1000", "3")].map(|(a, b)| (a.to_string(), b.to_string()));
+    assert_eq!(seeds, want);
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(
+        summary.contains("500: 3 (missing seeds [3])") && summary.contains("1000: 3 (missing seeds [4])"),
+        "{summary}"
+    );
+}
+
+#[test]
+fn published_curves_in_both_formats_join_the_report() {
+    let dir = tempdir("published");
+    let runs = dir.join("runs");
+    rliable_fixture(&runs);
+    let reference = dir.join("reference");
+    std::fs::create_dir_all(&reference).unwrap();
+    std::fs::write(reference.join("cartpole-swingup.csv"), "seed,step,return\n1,0,80\n1,1000,850\n2,1000,870\n")
+        .unwrap();
+    std::fs::write(reference.join("cup-catch.csv"), "step,reward,seed\n0,10,1\n1000,900,1\n").unwrap();
+    let out = dir.join("report");
+    let args = ["report", runs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--reps", "100"];
+    let result = bench(&[&args[..], &["--reference", reference.to_str().unwrap()]].concat());
+    assert!(result.status.success(), "{}", text(&result));
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(summary.contains("TD-MPC published"), "{summary}");
+    assert!(summary.contains("| 860.0 (2) |") && summary.contains("| 900.0 (1) |"), "{summary}");
+}
+
+#[test]
+fn check_passes_identical_runs_and_fails_a_regression_or_a_missing_cell() {
+    let dir = tempdir("check");
+    let baseline = dir.join("baseline");
+    rliable_fixture(&baseline);
+    let run = |runs: &Path| bench(&["check", runs.to_str().unwrap(), "--baseline", baseline.to_str().unwrap()]);
+
+    let same = run(&baseline);
+    assert!(same.status.success(), "{}", text(&same));
+    assert_eq!(text(&same).matches(" ok").count(), 8, "2 tasks x 2 algos x (final, auc): {}", text(&same));
+
+    let degraded = dir.join("degraded");
+    rliable_fixture(&degraded);
+    for seed in 1..=4 {
+        write_run(&degraded, "dmc:cup-catch", "tdmpc", seed, &[0, 1000], &[0.0, 100.0]);
+    }
+    let out = run(&degraded);
+    assert!(!out.status.success());
+    assert!(text(&out).contains("REGRESSION"), "{}", text(&out));
+
+    let missing = dir.join("missing");
+    rliable_fixture(&missing);
+    std::fs::remove_dir_all(missing.join("dmc-cup-catch/sac")).unwrap();
+    let out = run(&missing);
+    assert!(!out.status.success());
+    assert!(text(&out).contains("MISSING"), "{}", text(&out));
+}
