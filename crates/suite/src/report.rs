@@ -16,6 +16,9 @@ const SOURCE_PATH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tdm
 /// One run (suite, task, algo, seed).
 pub type RunKey = (String, String, String, u64);
 
+/// What report.py takes per evaluation: suite, task, algo, seed, env step, score, normalised.
+type Record = (String, String, String, u64, u64, f64, Option<f64>);
+
 /// One evaluation of one run: its score (the mean return over the evaluation episodes, or
 /// the success rate on Meta-World) and the score normalised for aggregates across tasks
 /// (DMControl: / 1000; Meta-World: the success rate; none for Gymnasium tasks).
@@ -123,7 +126,7 @@ pub struct ReportOptions {
 /// Returns the files written.
 pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Vec<String>> {
     let runs = collect(runs_dir)?;
-    let records: Vec<(String, String, String, u64, u64, f64, Option<f64>)> = runs
+    let records: Vec<Record> = runs
         .iter()
         .flat_map(|((suite, task, algo, seed), scores)| {
             scores
@@ -233,14 +236,15 @@ fn mean_std(xs: &[f64]) -> (f64, f64) {
 /// identical seeds does not turn float noise into failures). Missing cells fail too.
 pub fn check(runs_dir: &Path, baseline_dir: &Path, tolerance: f64) -> Result<Vec<Verdict>> {
     let (new, baseline) = (collect(runs_dir)?, collect(baseline_dir)?);
-    let mut groups: BTreeMap<(String, String), Vec<(u64, &Vec<Score>)>> = BTreeMap::new();
-    for ((_, task, algo, seed), scores) in &baseline {
-        groups.entry((task.clone(), algo.clone())).or_default().push((*seed, scores));
+    // (task, algo) -> the baseline's runs of it, one per seed.
+    let mut groups: BTreeMap<(String, String), Vec<&Vec<Score>>> = BTreeMap::new();
+    for ((_, task, algo, _), scores) in &baseline {
+        groups.entry((task.clone(), algo.clone())).or_default().push(scores);
     }
     let mut verdicts = Vec::new();
     for ((task, algo), seeds) in groups {
-        let last = seeds.iter().filter_map(|(_, s)| s.last().map(|s| s.env_step)).max().unwrap_or(0);
-        let base: Vec<(f64, f64)> = seeds.iter().filter_map(|(_, s)| final_and_auc(s, last)).collect();
+        let last = seeds.iter().filter_map(|s| s.last().map(|s| s.env_step)).max().unwrap_or(0);
+        let base: Vec<(f64, f64)> = seeds.iter().filter_map(|s| final_and_auc(s, last)).collect();
         let fresh: Vec<(f64, f64)> = new
             .iter()
             .filter(|((_, t, a, _), _)| *t == task && *a == algo)
