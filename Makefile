@@ -15,7 +15,7 @@ export LIBTORCH = $(realpath $(VENV))/lib/python3.11/site-packages/torch
 export PYO3_PYTHON = $(realpath $(VENV))/bin/python
 export TDMPC_BENCH_VENV = $(realpath $(VENV))
 
-.PHONY: setup venv build bench test lint clean-venv
+.PHONY: setup venv build bench smoke test lint clean-venv
 
 setup: venv build
 
@@ -39,6 +39,15 @@ bench: setup
 	$(BIN) env-check mw:reach-v3 --seed 1
 	$(BIN) env-check gym:Pendulum-v1 --seed 1
 	$(BIN) grid bench-suite/quick.toml
+	$(BIN) report runs/quick
+
+# CI's end-to-end gate: the smoke suite from scratch, its report, and `check` against the
+# committed baseline (results/baselines/smoke; deterministic on this machine, ~1 minute).
+smoke: setup
+	rm -rf runs/smoke
+	$(BIN) grid bench-suite/smoke.toml
+	$(BIN) report runs/smoke --reps 500
+	$(BIN) check runs/smoke --baseline results/baselines/smoke
 
 test: setup
 	cargo test --release --workspace --all-targets
