@@ -83,6 +83,12 @@ enum Command {
         /// Discard and rerun the cells whose config changed since their results were written.
         #[arg(long)]
         force: bool,
+        /// Print a Slurm job-array script for the unfinished cells instead of running them.
+        #[arg(long)]
+        slurm: bool,
+        /// Extra #SBATCH lines for --slurm, e.g. --sbatch=--partition=cpu --sbatch=--time=12:00:00.
+        #[arg(long, value_name = "OPTION", allow_hyphen_values = true)]
+        sbatch: Vec<String>,
     },
     /// Run one cell of a suite: what `grid` runs per cell, and what a cluster array task runs.
     Cell {
@@ -256,10 +262,19 @@ fn run(cli: Cli) -> Result<()> {
             suite::run_dir::write_atomic(&eval_out, csv(suite::perf::EVAL_HEADER, &|r| r.eval_csv()).as_bytes())?;
             Ok(())
         }
-        Command::Grid { suite, jobs, threads_per_job, force } => {
+        Command::Grid { suite, jobs, threads_per_job, force, slurm, sbatch } => {
             let suite = suite::grid::Suite::load(&suite)?;
             gym::python::init(cli.venv.as_deref())?;
             let (default_jobs, default_threads) = suite::grid::GridOptions::default_split();
+            if slurm {
+                suite.validate()?;
+                let exe = std::env::current_exe().context("locating this executable")?;
+                print!(
+                    "{}",
+                    suite::grid::slurm_script(&suite, &exe, threads_per_job.unwrap_or(default_threads), &sbatch)?
+                );
+                return Ok(());
+            }
             let opts = suite::grid::GridOptions {
                 jobs: jobs.unwrap_or(default_jobs).max(1),
                 threads_per_job: threads_per_job.unwrap_or(default_threads).max(1),

@@ -333,11 +333,11 @@ def _summary(runs, per_task, across, improvement, published, at_steps, reps, see
         if published:
             header += " TD-MPC published (mean, n) |"
         lines += [header, "|" + "---|" * (header.count("|") - 1)]
-        for (s, task, algo), steps in sorted(runs.items()):
+        for (s, task, algo), steps in sorted(runs.items(), key=lambda kv: (kv[0][1], kv[0][2] != "tdmpc", kv[0][2])):
             if s != suite:
                 continue
             final = max(steps)
-            chosen = sorted({st for st in at_steps if st in steps} | {final})
+            chosen = sorted({st for st in at_steps if st in steps} | {min(steps), final})
             for step in chosen:
                 r = next(r for r in per_task if (r["suite"], r["task"], r["algo"], r["env_step"]) == (suite, task, algo, step))
                 row = (f"| {task} | {algo} | {step}{' (final)' if step == final else ''} | {r['n_seeds']} | "

@@ -404,11 +404,13 @@ pub fn run(suite: &Suite, opts: &GridOptions) -> Result<GridSummary> {
                 Ok(Some(status)) => {
                     if status.success() && RunDir::done_path(&r.cell.dir).exists() {
                         display.line(&format!("done  {}", r.cell.label()));
+                        display.finished(suite.env_steps);
                         summary.done.push(r.cell.label());
                     } else {
                         let error = failure(&r.cell, &status.to_string());
                         let _ = std::fs::write(r.cell.failed_path(), &error);
                         display.line(&format!("FAIL  {}: {error}", r.cell.label()));
+                        display.finished(suite.env_steps);
                         summary.failed.push((r.cell.label(), error));
                     }
                 }
@@ -484,6 +486,9 @@ struct Display {
     budget: u64,
     start: Instant,
     steps_at_start: Option<u64>,
+    /// Env steps of the cells that ended in this grid run (a failed cell counts as its budget,
+    /// which no longer needs running).
+    ended_steps: u64,
     last_plain: Instant,
 }
 
@@ -501,6 +506,7 @@ impl Display {
             budget: pending as u64 * suite.env_steps,
             start: Instant::now(),
             steps_at_start: None,
+            ended_steps: 0,
             last_plain: Instant::now(),
         };
         display.line(&format!("grid {}: {total_cells} cells, {done} already done, {pending} to run", suite.name));
@@ -517,7 +523,7 @@ impl Display {
     }
 
     fn update(&mut self, running: &[Running], done: usize, failed: usize, pending: usize) {
-        let steps: u64 = running.iter().filter_map(|r| latest_env_step(&r.cell.dir)).sum();
+        let steps: u64 = self.ended_steps + running.iter().filter_map(|r| latest_env_step(&r.cell.dir)).sum::<u64>();
         let base = *self.steps_at_start.get_or_insert(steps);
         let elapsed = self.start.elapsed().as_secs_f64().max(1e-3);
         let rate = steps.saturating_sub(base) as f64 / elapsed;
@@ -536,6 +542,10 @@ impl Display {
             }
             None => {}
         }
+    }
+
+    fn finished(&mut self, budget: u64) {
+        self.ended_steps += budget;
     }
 
     fn finish(&self) {
@@ -579,6 +589,40 @@ pub fn run_cell(suite: &Suite, index: usize, threads: usize) -> Result<f64> {
     let result = crate::train(&cell.train_args(suite, threads));
     drop(lock);
     result
+}
+
+/// A Slurm batch script that runs the suite's unfinished cells as one job array, one
+/// `tdmpc-bench cell` per array task (the same command the local grid runs). Cells resume
+/// from their checkpoints, so resubmitting the script after a preemption continues them.
+pub fn slurm_script(suite: &Suite, exe: &Path, threads: usize, extra: &[String]) -> Result<String> {
+    let pending: Vec<String> = suite
+        .cells()
+        .iter()
+        .filter(|c| !matches!(cell_state(c), CellState::Done { .. }))
+        .map(|c| c.index.to_string())
+        .collect();
+    if pending.is_empty() {
+        return Err(SuiteError::Invalid(format!("{}: every cell is done", suite.path.display())));
+    }
+    let absolute = |p: &Path| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+    let logs = absolute(&suite.out).join("slurm");
+    let mut script = format!(
+        "#!/bin/bash\n#SBATCH --job-name={name}\n#SBATCH --array={array}\n#SBATCH --cpus-per-task={threads}\n#SBATCH --output={logs}/%A_%a.log\n",
+        name = suite.name,
+        array = pending.join(","),
+        logs = logs.display()
+    );
+    for line in extra {
+        script += &format!("#SBATCH {line}\n");
+    }
+    script += &format!(
+        "mkdir -p {logs}\ncd {cwd}\nexec {exe} cell {suite} --index \"$SLURM_ARRAY_TASK_ID\" --threads {threads}\n",
+        logs = logs.display(),
+        cwd = absolute(Path::new(".")).display(),
+        exe = exe.display(),
+        suite = absolute(&suite.path).display()
+    );
+    Ok(script)
 }
 
 /// `tdmpc-bench status`: one line per cell.
@@ -665,6 +709,18 @@ horizon = 2
             .unwrap_err()
             .to_string();
         assert!(stray.contains("not in tasks"), "{stray}");
+    }
+
+    #[test]
+    fn the_slurm_script_is_a_job_array_of_the_unfinished_cells() {
+        let suite = Suite::load(&write("slurm", GOOD)).unwrap();
+        let script = slurm_script(&suite, Path::new("/opt/tdmpc-bench"), 2, &["--partition=cpu".into()]).unwrap();
+        assert!(script.starts_with("#!/bin/bash\n#SBATCH --job-name=t\n#SBATCH --array=0,1,2,3,4,5,6,7\n"), "{script}");
+        assert!(script.contains("#SBATCH --cpus-per-task=2\n") && script.contains("#SBATCH --partition=cpu\n"));
+        assert!(
+            script.contains("exec /opt/tdmpc-bench cell /")
+                && script.contains(r#"--index "$SLURM_ARRAY_TASK_ID" --threads 2"#)
+        );
     }
 
     #[test]
