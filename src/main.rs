@@ -140,7 +140,8 @@ enum Command {
         /// Timed repetitions per measurement (the median is reported).
         #[arg(long, default_value_t = 15)]
         reps: usize,
-        /// Where perf.csv goes; the batched-evaluation timings go to eval.csv beside it.
+        /// Where perf.csv goes; eval.csv (batched evaluation) and replay.csv (replay bytes per
+        /// step) go beside it.
         #[arg(long, default_value = "results/perf/perf.csv")]
         out: PathBuf,
     },
@@ -234,11 +235,15 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Perf { tasks, threads, precision, reps, out } => {
             gym::python::init(cli.venv.as_deref())?;
-            let mut rows = Vec::new();
+            let (mut rows, mut replay) = (Vec::new(), format!("{}\n", suite::perf::REPLAY_HEADER));
             println!("{}", suite::perf::HEADER);
             for task in &tasks {
-                let env = gym::PyEnv::make(&task.parse()?, 0)?;
+                let id: TaskId = task.parse()?;
+                let env = gym::PyEnv::make(&id, 0)?;
                 let (obs_dim, action_dim) = (env.observation_space().flat_dim(), env.action_space().flat_dim());
+                // Agent steps per episode of 1000 env steps, DMControl's length.
+                let episode = 1000 / id.default_action_repeat();
+                replay += &(suite::perf::replay_csv(task, obs_dim, action_dim, episode) + "\n");
                 for &p in &precision {
                     for &t in &threads {
                         let row = suite::perf::measure(task, obs_dim, action_dim, p, t.max(1), reps.max(1))?;
@@ -260,6 +265,8 @@ fn run(cli: Cli) -> Result<()> {
             };
             suite::run_dir::write_atomic(&out, csv(suite::perf::HEADER, &|r| r.csv()).as_bytes())?;
             suite::run_dir::write_atomic(&eval_out, csv(suite::perf::EVAL_HEADER, &|r| r.eval_csv()).as_bytes())?;
+            print!("{replay}");
+            suite::run_dir::write_atomic(&out.with_file_name("replay.csv"), replay.as_bytes())?;
             Ok(())
         }
         Command::Grid { suite, jobs, threads_per_job, force, slurm, sbatch } => {

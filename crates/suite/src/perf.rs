@@ -13,6 +13,18 @@ use crate::protocol::EVAL_EPISODES;
 pub const HEADER: &str =
     "task,precision,threads,plan_ms,update_ms,agent_step_ms,gflop_per_step,achieved_gflops,peak_gflops";
 
+/// Replay memory per stored agent step against its payload (observation, action, reward).
+pub const REPLAY_HEADER: &str = "task,obs_dim,action_dim,episode_steps,payload_bytes_per_step,stored_bytes_per_step,overhead";
+
+/// The replay row of a task with these dimensions and episode length (agent steps).
+pub fn replay_csv(task: &str, obs_dim: usize, action_dim: usize, episode_steps: usize) -> String {
+    let replay = Replay::new(100_000, obs_dim, action_dim, 5, 0.6, 0.4);
+    let payload = 4.0 * (obs_dim + action_dim + 1) as f64;
+    // T + 1 slots hold an episode of T steps.
+    let stored = replay.bytes_per_slot() * (episode_steps + 1) as f64 / episode_steps as f64;
+    format!("{task},{obs_dim},{action_dim},{episode_steps},{payload:.1},{stored:.1},{:.2}", stored / payload)
+}
+
 /// Batched against sequential evaluation: the planning time of one evaluation step of
 /// EVAL_EPISODES episodes, as that many one-env calls or as one call for all of them.
 pub const EVAL_HEADER: &str = "task,precision,threads,episodes,sequential_ms,batched_ms,speedup";
@@ -122,13 +134,15 @@ pub fn measure(
         agent.act(&obs, &mut state, step, true);
     });
     let mut states: Vec<PlanState> = (0..EVAL_EPISODES as u64).map(PlanState::new).collect();
-    let eval_sequential_ms = median_ms(reps, || {
+    // Each repetition is EVAL_EPISODES plans: fewer repetitions give as stable a median.
+    let eval_reps = (reps / 3).max(3);
+    let eval_sequential_ms = median_ms(eval_reps, || {
         for state in states.chunks_mut(1) {
             agent.act(&obs, state, step, false);
         }
     });
     let all_obs = obs.repeat([EVAL_EPISODES as i64, 1]);
-    let eval_batched_ms = median_ms(reps, || {
+    let eval_batched_ms = median_ms(eval_reps, || {
         agent.act(&all_obs, &mut states, step, false);
     });
     let gflop = (flops::plan(&cfg, obs_dim, action_dim, cfg.horizon) + flops::update(&cfg, obs_dim, action_dim)) / 1e9;

@@ -87,11 +87,6 @@ impl Replay {
         self.written == 0
     }
 
-    /// Bytes held per slot: the observation, action and reward, plus terminal and priority.
-    pub fn bytes_per_slot(&self) -> usize {
-        4 * (self.obs.size()[1] + self.action.size()[1] + 3) as usize
-    }
-
     /// Whether any valid sequence start exists.
     pub fn can_sample(&self) -> bool {
         self.priority.sum(Kind::Float).double_value(&[]) > 0.0
@@ -183,6 +178,13 @@ impl Replay {
             ("terminal", &self.terminal),
             ("priority", &self.priority),
         ]
+    }
+
+    /// Bytes held per slot, summed over every stored tensor (obs, action, reward, terminal
+    /// flag, priority). An episode of T steps takes T + 1 slots.
+    pub fn bytes_per_slot(&self) -> f64 {
+        let bytes: usize = self.tensors().iter().map(|(_, t)| t.numel() * t.kind().elt_size_in_bytes()).sum();
+        bytes as f64 / self.capacity as f64
     }
 
     pub fn counters(&self) -> (f64, i64, i64) {
@@ -305,6 +307,6 @@ mod tests {
             }
         }
         assert_eq!(replay.len(), 23);
-        assert_eq!(replay.bytes_per_slot(), 4 * (2 + 1 + 3));
+        assert_eq!(replay.bytes_per_slot(), (4 * (2 + 1 + 3)) as f64, "obs, action, reward, terminal, priority");
     }
 }
