@@ -595,12 +595,8 @@ pub fn run_cell(suite: &Suite, index: usize, threads: usize) -> Result<f64> {
 /// `tdmpc-bench cell` per array task (the same command the local grid runs). Cells resume
 /// from their checkpoints, so resubmitting the script after a preemption continues them.
 pub fn slurm_script(suite: &Suite, exe: &Path, threads: usize, extra: &[String]) -> Result<String> {
-    let pending: Vec<String> = suite
-        .cells()
-        .iter()
-        .filter(|c| !matches!(cell_state(c), CellState::Done { .. }))
-        .map(|c| c.index.to_string())
-        .collect();
+    let pending: Vec<usize> =
+        suite.cells().iter().filter(|c| !matches!(cell_state(c), CellState::Done { .. })).map(|c| c.index).collect();
     if pending.is_empty() {
         return Err(SuiteError::Invalid(format!("{}: every cell is done", suite.path.display())));
     }
@@ -609,7 +605,7 @@ pub fn slurm_script(suite: &Suite, exe: &Path, threads: usize, extra: &[String])
     let mut script = format!(
         "#!/bin/bash\n#SBATCH --job-name={name}\n#SBATCH --array={array}\n#SBATCH --cpus-per-task={threads}\n#SBATCH --output={logs}/%A_%a.log\n",
         name = suite.name,
-        array = pending.join(","),
+        array = index_ranges(&pending),
         logs = logs.display()
     );
     for line in extra {
@@ -623,6 +619,20 @@ pub fn slurm_script(suite: &Suite, exe: &Path, threads: usize, extra: &[String])
         suite = absolute(&suite.path).display()
     );
     Ok(script)
+}
+
+/// Sorted indices as Slurm writes an array: runs of consecutive indices as "a-b".
+fn index_ranges(indices: &[usize]) -> String {
+    let mut ranges: Vec<(usize, usize)> = Vec::new();
+    for &i in indices {
+        match ranges.last_mut() {
+            Some((_, end)) if *end + 1 == i => *end = i,
+            _ => ranges.push((i, i)),
+        }
+    }
+    let text: Vec<String> =
+        ranges.iter().map(|&(a, b)| if a == b { a.to_string() } else { format!("{a}-{b}") }).collect();
+    text.join(",")
 }
 
 /// `tdmpc-bench status`: one line per cell.
@@ -715,7 +725,8 @@ horizon = 2
     fn the_slurm_script_is_a_job_array_of_the_unfinished_cells() {
         let suite = Suite::load(&write("slurm", GOOD)).unwrap();
         let script = slurm_script(&suite, Path::new("/opt/tdmpc-bench"), 2, &["--partition=cpu".into()]).unwrap();
-        assert!(script.starts_with("#!/bin/bash\n#SBATCH --job-name=t\n#SBATCH --array=0,1,2,3,4,5,6,7\n"), "{script}");
+        assert!(script.starts_with("#!/bin/bash\n#SBATCH --job-name=t\n#SBATCH --array=0-7\n"), "{script}");
+        assert_eq!(index_ranges(&[0, 1, 2, 5, 7, 8]), "0-2,5,7-8");
         assert!(script.contains("#SBATCH --cpus-per-task=2\n") && script.contains("#SBATCH --partition=cpu\n"));
         assert!(
             script.contains("exec /opt/tdmpc-bench cell /")

@@ -14,7 +14,8 @@ pub const HEADER: &str =
     "task,precision,threads,plan_ms,update_ms,agent_step_ms,gflop_per_step,achieved_gflops,peak_gflops";
 
 /// Replay memory per stored agent step against its payload (observation, action, reward).
-pub const REPLAY_HEADER: &str = "task,obs_dim,action_dim,episode_steps,payload_bytes_per_step,stored_bytes_per_step,overhead";
+pub const REPLAY_HEADER: &str =
+    "task,obs_dim,action_dim,episode_steps,payload_bytes_per_step,stored_bytes_per_step,overhead";
 
 /// The replay row of a task with these dimensions and episode length (agent steps).
 pub fn replay_csv(task: &str, obs_dim: usize, action_dim: usize, episode_steps: usize) -> String {
