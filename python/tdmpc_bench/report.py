@@ -136,8 +136,9 @@ def build(records, out, reps, seed, at_steps, published):
             )
     written.append(_write_csv(os.path.join(out, "aggregate.csv"), per_task))
 
-    # Across tasks, normalised: per (suite, algo, env_step), over the tasks that have a
-    # normalisation and at least one seed at that step; n_tasks says how many.
+    # Across tasks, normalised: per (suite, algo, env_step), over the normalisable tasks that
+    # every algorithm of the suite ran (so that algorithms are compared on the same tasks) and
+    # that have at least one seed at that step; n_tasks says how many, of_tasks of how many.
     across = []
     by_algo = defaultdict(lambda: defaultdict(dict))  # (suite, algo) -> step -> task -> [normalised]
     for (suite, task, algo), steps in runs.items():
@@ -146,13 +147,18 @@ def build(records, out, reps, seed, at_steps, published):
             if normalised:
                 by_algo[(suite, algo)][step][task] = np.array(normalised, dtype=float)
     tasks_of = {key: set().union(*[set(t) for t in steps.values()]) for key, steps in by_algo.items()}
+    common = {}
+    for (suite, algo), tasks in tasks_of.items():
+        common[suite] = common.get(suite, tasks) & tasks
     for (suite, algo), steps in sorted(by_algo.items()):
         for step in sorted(steps):
-            tasks = [steps[step][t] for t in sorted(steps[step])]
+            tasks = [steps[step][t] for t in sorted(steps[step]) if t in common[suite]]
+            if not tasks:
+                continue
             funcs = list(AGGREGATES.values())
             point, ci = _interval(tasks, lambda *t: np.array([f(t) for f in funcs]), reps, seed)
             row = {"suite": suite, "algo": algo, "env_step": step, "n_tasks": len(tasks),
-                   "of_tasks": len(tasks_of[(suite, algo)]), "n_runs": int(sum(len(t) for t in tasks))}
+                   "of_tasks": len(common[suite]), "n_runs": int(sum(len(t) for t in tasks))}
             for i, name in enumerate(AGGREGATES):
                 row[name] = point[i]
                 row[f"{name}_ci_low"], row[f"{name}_ci_high"] = ci[0][i], ci[1][i]
@@ -163,7 +169,7 @@ def build(records, out, reps, seed, at_steps, published):
 
     improvement = _probability_of_improvement(runs, reps, seed)
     written += _figures(runs, per_task, across, improvement, published, reps, seed, out)
-    written.append(_summary(runs, per_task, across, improvement, published, at_steps, reps, seed, out))
+    written.append(_summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out))
     return written
 
 
@@ -246,7 +252,7 @@ def _figures(runs, per_task, across, improvement, published, reps, seed, out):
                 rows = [r for r in suite_rows if r["algo"] == algo]
                 x = [r["env_step"] for r in rows]
                 ax.plot(x, [r["iqm"] for r in rows], color=_colour(algo), lw=2,
-                        label=f"{_label(algo)} ({rows[-1]['n_tasks']} tasks)")
+                        label=f"{_label(algo)} ({rows[-1]['n_tasks']} task{'s' if rows[-1]['n_tasks'] > 1 else ''})")
                 ax.fill_between(x, [r["iqm_ci_low"] for r in rows], [r["iqm_ci_high"] for r in rows],
                                 color=_colour(algo), alpha=0.2, lw=0)
             ax.set_xlabel("environment steps")
@@ -318,7 +324,7 @@ def _save(fig, out, stem):
     return paths
 
 
-def _summary(runs, per_task, across, improvement, published, at_steps, reps, seed, out):
+def _summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out):
     lines = ["# Benchmark report", ""]
     lines.append(
         f"Scores: mean over evaluation episodes of each seed (Meta-World: success rate). Spread over seeds: "
@@ -350,7 +356,9 @@ def _summary(runs, per_task, across, improvement, published, at_steps, reps, see
         lines.append("")
         suite_rows = [r for r in across if r["suite"] == suite]
         if suite_rows:
-            lines += ["Across tasks (normalised), at each algorithm's final evaluation step:", "",
+            shared = ", ".join(sorted(common[suite]))
+            lines += [f"Across the tasks every algorithm ran ({shared}; normalised), at each algorithm's "
+                      "final evaluation step:", "",
                       "| algo | env step | tasks | runs | IQM [95% CI] | mean [95% CI] | optimality gap [95% CI] |",
                       "|---|---|---|---|---|---|---|"]
             for algo in sorted({r["algo"] for r in suite_rows}):
