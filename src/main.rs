@@ -69,6 +69,9 @@ enum Command {
         /// The suite name written into the CSV rows.
         #[arg(long, default_value = "train")]
         suite: String,
+        /// Where TD-MPC's networks run: cpu, cuda or cuda:N.
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// Run every cell (task x algo x seed) of a suite file, each in its own process; finished
     /// cells are skipped and partial ones resumed, so rerunning the same command continues.
@@ -140,6 +143,9 @@ enum Command {
         /// Timed repetitions per measurement (the median is reported).
         #[arg(long, default_value_t = 15)]
         reps: usize,
+        /// cpu, cuda or cuda:N.
+        #[arg(long, default_value = "cpu")]
+        device: String,
         /// Where perf.csv goes; eval.csv (batched evaluation) and replay.csv (replay bytes per
         /// step) go beside it.
         #[arg(long, default_value = "results/perf/perf.csv")]
@@ -206,6 +212,7 @@ fn run(cli: Cli) -> Result<()> {
             set,
             threads,
             suite,
+            device,
         } => {
             let task: TaskId = task.parse()?;
             let algo = suite::Algo::parse(&algo)?;
@@ -219,6 +226,7 @@ fn run(cli: Cli) -> Result<()> {
             args.eval_envs = eval_envs.unwrap_or(eval_episodes);
             args.overrides = set;
             args.suite = suite;
+            args.device = suite::train::parse_device(&device)?;
             if let Some(threads) = threads {
                 args.threads = threads.max(1);
             }
@@ -233,8 +241,9 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Perf { tasks, threads, precision, reps, out } => {
+        Command::Perf { tasks, threads, precision, reps, device, out } => {
             gym::python::init(cli.venv.as_deref())?;
+            let device = suite::train::parse_device(&device)?;
             let (mut rows, mut replay) = (Vec::new(), format!("{}\n", suite::perf::REPLAY_HEADER));
             println!("{}", suite::perf::HEADER);
             for task in &tasks {
@@ -246,7 +255,7 @@ fn run(cli: Cli) -> Result<()> {
                 replay += &(suite::perf::replay_csv(task, obs_dim, action_dim, episode) + "\n");
                 for &p in &precision {
                     for &t in &threads {
-                        let row = suite::perf::measure(task, obs_dim, action_dim, p, t.max(1), reps.max(1))?;
+                        let row = suite::perf::measure(task, obs_dim, action_dim, p, t.max(1), device, reps.max(1))?;
                         println!("{}", row.csv());
                         rows.push(row);
                     }

@@ -71,3 +71,19 @@ fn bad_input_fails_with_a_helpful_message_and_no_panic() {
         assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
     }
 }
+
+#[test]
+fn a_device_that_is_not_there_is_refused_with_what_is() {
+    let out_dir = std::env::temp_dir().join(format!("tdmpc-bench-device-{}", std::process::id()));
+    let train = |device: &str| {
+        tdmpc_bench(&["train", "--task", "gym:Pendulum-v1", "--out", out_dir.to_str().unwrap(), "--device", device])
+    };
+    let typo = train("gpu");
+    assert!(!typo.status.success());
+    assert!(String::from_utf8_lossy(&typo.stderr).contains("use cpu, cuda or cuda:N"));
+    // This project's machines have no GPU; with one, cuda:7 is still out of range.
+    let missing = train("cuda:7");
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("CUDA device(s) on this machine"));
+    assert!(!out_dir.exists(), "nothing ran");
+}

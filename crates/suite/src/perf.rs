@@ -78,12 +78,19 @@ impl PerfRow {
     }
 }
 
-fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
-    f(); // warm-up: allocations, oneDNN kernel selection
+fn median_ms(device: Device, reps: usize, mut f: impl FnMut()) -> f64 {
+    // CUDA runs asynchronously: a call is done when its device has finished.
+    let mut call = || {
+        f();
+        if let Device::Cuda(n) = device {
+            tch::Cuda::synchronize(n as i64);
+        }
+    };
+    call(); // warm-up: allocations, oneDNN kernel selection
     let mut times: Vec<f64> = (0..reps)
         .map(|_| {
             let start = Instant::now();
-            f();
+            call();
             start.elapsed().as_secs_f64() * 1e3
         })
         .collect();
@@ -92,10 +99,10 @@ fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// The matrix-product rate at planning sizes (10 envs x 537 trajectories, 512 wide) in `kind`.
-pub fn peak_gflops(kind: Kind, reps: usize) -> f64 {
-    let x = Tensor::rand([5370, 512], (kind, Device::Cpu));
-    let w = Tensor::rand([512, 512], (kind, Device::Cpu));
-    let ms = median_ms(reps, || {
+pub fn peak_gflops(kind: Kind, device: Device, reps: usize) -> f64 {
+    let x = Tensor::rand([5370, 512], (kind, device));
+    let w = Tensor::rand([512, 512], (kind, device));
+    let ms = median_ms(device, reps, || {
         let _ = x.matmul(&w);
     });
     2.0 * 5370.0 * 512.0 * 512.0 / ms / 1e6
@@ -108,12 +115,13 @@ pub fn measure(
     action_dim: usize,
     precision: Precision,
     threads: usize,
+    device: Device,
     reps: usize,
 ) -> Result<PerfRow> {
     tch::set_num_threads(threads as i32);
     tch::manual_seed(0);
     let cfg = Config { precision, update_precision: precision, ..Config::default() };
-    let mut agent = TdMpc::new(obs_dim, action_dim, cfg.clone(), Device::Cpu)?;
+    let mut agent = TdMpc::new(obs_dim, action_dim, cfg.clone(), device)?;
     let mut replay = Replay::new(20_000, obs_dim, action_dim, cfg.horizon, cfg.per_alpha, cfg.per_beta);
     for _ in 0..20 {
         let t = 125;
@@ -128,22 +136,22 @@ pub fn measure(
     // Past both schedules: the full horizon, as for most of a run.
     let step = cfg.horizon_schedule.duration.max(cfg.std_schedule.duration) + 1;
     let mut state = [PlanState::new(1)];
-    let update_ms = median_ms(reps, || {
+    let update_ms = median_ms(device, reps, || {
         agent.update(&mut replay);
     });
-    let plan_ms = median_ms(reps, || {
+    let plan_ms = median_ms(device, reps, || {
         agent.act(&obs, &mut state, step, true);
     });
     let mut states: Vec<PlanState> = (0..EVAL_EPISODES as u64).map(PlanState::new).collect();
     // Each repetition is EVAL_EPISODES plans: fewer repetitions give as stable a median.
     let eval_reps = (reps / 3).max(3);
-    let eval_sequential_ms = median_ms(eval_reps, || {
+    let eval_sequential_ms = median_ms(device, eval_reps, || {
         for state in states.chunks_mut(1) {
             agent.act(&obs, state, step, false);
         }
     });
     let all_obs = obs.repeat([EVAL_EPISODES as i64, 1]);
-    let eval_batched_ms = median_ms(eval_reps, || {
+    let eval_batched_ms = median_ms(device, eval_reps, || {
         agent.act(&all_obs, &mut states, step, false);
     });
     let gflop = (flops::plan(&cfg, obs_dim, action_dim, cfg.horizon) + flops::update(&cfg, obs_dim, action_dim)) / 1e9;
@@ -154,7 +162,7 @@ pub fn measure(
         plan_ms,
         update_ms,
         gflop_per_step: gflop,
-        peak_gflops: peak_gflops(agent.kinds().0, reps),
+        peak_gflops: peak_gflops(agent.kinds().0, device, reps),
         eval_sequential_ms,
         eval_batched_ms,
     })

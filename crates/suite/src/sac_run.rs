@@ -130,6 +130,9 @@ fn split_overrides(args: &TrainArgs) -> Result<(usize, Vec<(String, String)>)> {
 
 /// Run (or resume) one SAC run; returns the final evaluation's mean return.
 pub fn train(args: &TrainArgs) -> Result<f64> {
+    if args.device != tch::Device::Cpu {
+        return Err(SuiteError::Invalid("--device: the SAC baselines run SB3 on the CPU; drop --device".into()));
+    }
     let (repeat, sb3_overrides) = split_overrides(args)?;
     let env = gym::make(&args.task, args.seed, Some(repeat))?;
     let mut eval_envs = train::eval_envs(args, repeat)?;

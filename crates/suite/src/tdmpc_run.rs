@@ -71,7 +71,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     }
 
     tch::manual_seed(protocol::rng_seed(args.seed, 0));
-    let mut agent = TdMpc::new(obs_dim, action_dim, cfg.clone(), Device::Cpu)?;
+    let mut agent = TdMpc::new(obs_dim, action_dim, cfg.clone(), args.device)?;
     // T + 1 slots per episode: room for the steps plus one final observation per episode.
     let mut replay =
         Replay::new(stored + stored / 4 + 1_000, obs_dim, action_dim, cfg.horizon, cfg.per_alpha, cfg.per_beta);
@@ -276,8 +276,8 @@ fn manifest(args: &TrainArgs, cfg: &Config) -> Result<serde_json::Value> {
     let config = cfg.entries().into_iter().map(|(k, v)| (k.to_string(), json!(v))).collect();
     let mut manifest = train::base_manifest(args, config)?;
     manifest["precision"] = json!({
-        "planning": kind_name(cfg.precision.resolve(Device::Cpu)),
-        "update": kind_name(cfg.update_precision.resolve(Device::Cpu)),
+        "planning": kind_name(cfg.precision.resolve(args.device)),
+        "update": kind_name(cfg.update_precision.resolve(args.device)),
     });
     Ok(manifest)
 }

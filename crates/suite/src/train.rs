@@ -59,6 +59,8 @@ pub struct TrainArgs {
     pub eval_envs: usize,
     pub overrides: Vec<(String, String)>,
     pub threads: usize,
+    /// Where TD-MPC's networks live (SAC runs SB3 on the CPU).
+    pub device: tch::Device,
     pub out: PathBuf,
 }
 
@@ -75,8 +77,36 @@ impl TrainArgs {
             eval_envs: EVAL_EPISODES,
             overrides: Vec::new(),
             threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            device: tch::Device::Cpu,
             out,
         }
+    }
+}
+
+/// `cpu`, `cuda` or `cuda:N`, checked against what libtorch sees.
+pub fn parse_device(text: &str) -> Result<tch::Device> {
+    let device = match text.trim() {
+        "cpu" => return Ok(tch::Device::Cpu),
+        "cuda" => tch::Device::Cuda(0),
+        other => match other.strip_prefix("cuda:").and_then(|n| n.parse().ok()) {
+            Some(n) => tch::Device::Cuda(n),
+            None => return Err(SuiteError::Invalid(format!("--device {other:?}: use cpu, cuda or cuda:N"))),
+        },
+    };
+    let count = tch::Cuda::device_count();
+    match device {
+        tch::Device::Cuda(n) if (n as i64) < count => Ok(device),
+        _ => Err(SuiteError::Invalid(format!(
+            "--device {text}: libtorch sees {count} CUDA device(s) on this machine; use --device cpu{}",
+            if count > 0 { format!(" or cuda:0..cuda:{}", count - 1) } else { String::new() }
+        ))),
+    }
+}
+
+pub fn device_name(device: tch::Device) -> String {
+    match device {
+        tch::Device::Cuda(n) => format!("cuda:{n}"),
+        _ => "cpu".to_string(),
     }
 }
 
@@ -120,7 +150,7 @@ pub fn base_manifest(
         "versions": versions,
         "host": std::fs::read_to_string("/etc/hostname").unwrap_or_default().trim(),
         "threads": args.threads,
-        "device": "cpu",
+        "device": device_name(args.device),
     }))
 }
 
