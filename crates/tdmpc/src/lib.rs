@@ -7,6 +7,7 @@ pub mod adam;
 pub mod agent;
 pub mod config;
 pub mod flops;
+pub mod kernels;
 pub mod model;
 pub mod planner;
 pub mod replay;

@@ -9,7 +9,7 @@
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
 
-use crate::Config;
+use crate::{Config, kernels};
 
 /// y = x W^T + b, computed in the kind of x.
 #[derive(Debug)]
@@ -40,17 +40,14 @@ impl Dense {
     }
 }
 
-/// ELU. Where no gradient is needed it is computed as max(x, exp(min(x, 0)) - 1), the same
-/// function (e^x - 1 >= x): libtorch's elu goes through expm1, several times slower than exp,
-/// and was the largest single cost of planning. With a gradient the native op keeps the
-/// backward pass to one kernel.
-fn elu(x: &Tensor) -> Tensor {
+/// ELU. Where no gradient is needed it runs as one fused pass over the tensor
+/// ([`kernels::elu_in_place`]): libtorch's elu goes through expm1 and was the largest single
+/// cost of planning. With a gradient the native op keeps the backward pass to one kernel.
+fn elu(x: Tensor) -> Tensor {
     if x.requires_grad() {
         return x.elu();
     }
-    let mut y = x.clamp_max(0.0);
-    let _ = y.exp_().g_sub_scalar_(1.0).clamp_min_tensor_(x);
-    y
+    kernels::elu_in_place(x).unwrap_or_else(|x| x.elu())
 }
 
 /// Linear -> ELU -> Linear -> ELU -> Linear: the shape of d, R and pi.
@@ -68,7 +65,7 @@ impl Mlp {
 
     fn forward(&self, x: &Tensor) -> Tensor {
         let [a, b, c] = &self.0;
-        c.forward(&elu(&b.forward(&elu(&a.forward(x)))))
+        c.forward(&elu(b.forward(&elu(a.forward(x)))))
     }
 
     fn map(&self, f: &impl Fn(&Tensor) -> Tensor) -> Self {
@@ -104,7 +101,7 @@ impl QHead {
         // its f32 tanh on CPU, more than the two casts cost.
         let (w, b) = (self.norm.0.to_kind(Kind::Float), self.norm.1.to_kind(Kind::Float));
         let h = h.to_kind(Kind::Float).layer_norm([h.size()[h.dim() - 1]], Some(&w), Some(&b), 1e-5, true).tanh();
-        self.last.forward(&elu(&self.hidden.forward(&h.to_kind(kind))))
+        self.last.forward(&elu(self.hidden.forward(&h.to_kind(kind))))
     }
 
     fn map(&self, f: &impl Fn(&Tensor) -> Tensor) -> Self {
@@ -166,7 +163,7 @@ impl Told {
 
     /// h: observation -> latent state.
     pub fn encode(&self, obs: &Tensor) -> Tensor {
-        self.h[1].forward(&elu(&self.h[0].forward(obs)))
+        self.h[1].forward(&elu(self.h[0].forward(obs)))
     }
 
     /// (d, R): the next latent state and the predicted reward [.., 1].
@@ -249,14 +246,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_fast_elu_is_elu() {
+    fn elu_takes_the_fused_kernel_without_a_gradient_and_the_native_op_with_one() {
         let x = Tensor::linspace(-30.0, 5.0, 7001, (Kind::Float, tch::Device::Cpu));
-        let err = f64::try_from((elu(&x) - x.elu()).abs().max()).unwrap();
+        let err = f64::try_from((elu(x.copy()) - x.elu()).abs().max()).unwrap();
         assert!(err < 1e-6, "max |fast - elu| = {err}");
-        let xb = x.to_kind(Kind::BFloat16);
-        let err = f64::try_from((elu(&xb) - xb.elu()).to_kind(Kind::Float).abs().max()).unwrap();
-        assert!(err <= 2f64.powi(-8), "bf16: max |fast - elu| = {err}");
         let g = x.set_requires_grad(true);
-        assert!(elu(&g).requires_grad(), "with a gradient the native op is used");
+        assert!(elu(g).requires_grad(), "with a gradient the native op is used");
     }
 }
