@@ -149,6 +149,27 @@ fn a_killed_grid_resumes_with_no_row_lost_or_doubled() {
 }
 
 #[test]
+fn sigterm_stops_the_grid_and_its_cells_and_a_rerun_completes() {
+    let dir = tempdir("sigterm");
+    let suite = suite(&dir, &["gym:Pendulum-v1"], &["tdmpc"], 1000, 200);
+    let grid = bench(&["grid", "--jobs", "2"], &suite).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let checkpoint = dir.join("runs/gym-Pendulum-v1/tdmpc/seed_1/checkpoint.ot");
+    let start = Instant::now();
+    while !checkpoint.exists() && start.elapsed() < Duration::from_secs(300) {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let killed = Command::new("kill").args(["-TERM", &grid.id().to_string()]).status().unwrap();
+    assert!(killed.success());
+    let out = grid.wait_with_output().unwrap();
+    assert!(!out.status.success(), "an interrupted grid exits non-zero");
+    assert!(text(&out).contains("rerun the same command to resume"), "{}", text(&out));
+    // Its cells were stopped with it: nothing holds their locks, and a rerun completes them.
+    let again = run(&["grid", "--jobs", "2"], &suite);
+    assert!(again.status.success(), "{}", text(&again));
+    check_complete(&dir, 2, 6);
+}
+
+#[test]
 fn a_failing_cell_is_reported_and_the_others_finish() {
     let dir = tempdir("failing");
     // CarRacing needs Box2D, which the venv lacks: making it raises inside Python.
