@@ -18,10 +18,6 @@ impl<E: Env> ActionRepeat<E> {
     pub fn repeat(&self) -> usize {
         self.repeat
     }
-
-    pub fn inner(&self) -> &E {
-        &self.env
-    }
 }
 
 impl<E: Env> Env for ActionRepeat<E> {

@@ -31,10 +31,6 @@ impl Workspace {
         self.n_envs
     }
 
-    pub fn names(&self) -> impl Iterator<Item = &str> {
-        self.vars.keys().map(String::as_str)
-    }
-
     /// Write `value` ([n_envs, ...]) as variable `name` at time `t`. The first write fixes the
     /// variable's per-step shape and kind.
     pub fn set(&mut self, name: &str, t: usize, value: &Tensor) -> Result<()> {

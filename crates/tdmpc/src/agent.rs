@@ -75,18 +75,6 @@ impl TdMpc {
         })
     }
 
-    pub fn device(&self) -> Device {
-        self.device
-    }
-
-    pub fn model(&self) -> &Told {
-        &self.model
-    }
-
-    pub fn policy(&self) -> &Policy {
-        &self.policy
-    }
-
     /// Plan actions for a batch of observations [E, obs], one [`PlanState`] per row, at
     /// training step `step` (agent steps); `explore` adds the planner's exploration noise.
     pub fn act(&mut self, obs: &Tensor, states: &mut [PlanState], step: usize, explore: bool) -> Plan {
