@@ -136,8 +136,12 @@ fn start(explicit: Option<&Path>) -> Result<PathBuf> {
 }
 
 /// Compile `source` as module `name` (e.g. "tdmpc_bench.envs"), registered in sys.modules and
-/// as an attribute of its parent package, so that Python code can import it by name.
+/// as an attribute of its parent package, so that Python code can import it by name; a module
+/// already loaded is returned as it is.
 pub fn load_module<'py>(py: Python<'py>, name: &str, path: &str, source: &str) -> Result<Bound<'py, PyModule>> {
+    if let Ok(loaded) = py.import(name) {
+        return Ok(loaded);
+    }
     let context = format!("loading the embedded module {name}");
     let err = |e: String| GymError::Python { context: context.clone(), message: e, traceback: String::new() };
     let (code, file, module) = (

@@ -29,3 +29,8 @@ pub enum SuiteError {
 }
 
 pub type Result<T, E = SuiteError> = std::result::Result<T, E>;
+
+/// A Python exception as our error, with `context` (what we were doing) and its traceback.
+fn py_err<'a>(py: pyo3::Python<'a>, context: &'a str) -> impl FnOnce(pyo3::PyErr) -> SuiteError + 'a {
+    move |e| SuiteError::Gym(gym::python::to_error(py, e, context))
+}

@@ -5,9 +5,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use pyo3::prelude::*;
-use pyo3::types::PyModule;
 
-use crate::{Result, SuiteError};
+use crate::{Result, SuiteError, py_err};
 
 const MODULE: &str = "tdmpc_bench.report";
 const SOURCE: &str = include_str!("../../../python/tdmpc_bench/report.py");
@@ -136,7 +135,7 @@ pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Vec<String>> {
         .collect();
     let tasks: Vec<String> = runs.keys().map(|k| k.1.clone()).collect();
     Python::attach(|py| {
-        let module = report_module(py)?;
+        let module = gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?;
         let published = pyo3::types::PyDict::new(py);
         if let Some(dir) = &opts.reference {
             for (task, file) in reference_files(dir, &tasks)? {
@@ -181,17 +180,6 @@ fn reference_files(dir: &Path, tasks: &[String]) -> Result<Vec<(String, PathBuf)
         )));
     }
     Ok(found)
-}
-
-fn report_module(py: Python<'_>) -> Result<Bound<'_, PyModule>> {
-    match py.import(MODULE) {
-        Ok(module) => Ok(module),
-        Err(_) => Ok(gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?),
-    }
-}
-
-fn py_err<'a>(py: Python<'a>, context: &'a str) -> impl FnOnce(PyErr) -> SuiteError + 'a {
-    move |e| SuiteError::Gym(gym::python::to_error(py, e, context))
 }
 
 /// One line of `check`'s table.

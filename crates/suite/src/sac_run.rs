@@ -14,21 +14,14 @@ use serde_json::json;
 use crate::protocol;
 use crate::run_dir::{RunDir, RunId, TrainRow, write_atomic};
 use crate::train::{self, TrainArgs, check_same_run, final_mean_return, progress_bar, unix_seconds};
-use crate::{Result, SuiteError};
+use crate::{Result, SuiteError, py_err};
 
 const MODULE: &str = "tdmpc_bench.sac";
 const SOURCE: &str = include_str!("../../../python/tdmpc_bench/sac.py");
 const SOURCE_PATH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tdmpc_bench/sac.py");
 
 fn sac_module(py: Python<'_>) -> Result<Bound<'_, PyModule>> {
-    match py.import(MODULE) {
-        Ok(module) => Ok(module),
-        Err(_) => Ok(gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?),
-    }
-}
-
-fn py_err<'a>(py: Python<'a>, context: &'a str) -> impl FnOnce(PyErr) -> SuiteError + 'a {
-    move |e| SuiteError::Gym(gym::python::to_error(py, e, context))
+    Ok(gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?)
 }
 
 /// A finished training episode, as the handle saw it.
