@@ -96,6 +96,7 @@ fn aggregates_match_rliables_published_test_values_and_the_figures_are_written()
 
     for stem in [
         "curves_synthetic",
+        "seeds_synthetic",
         "aggregate_iqm_synthetic",
         "performance_profile_synthetic",
         "probability_of_improvement_synthetic",

@@ -232,7 +232,7 @@ def _figures(runs, per_task, across, improvement, published, reps, seed, out):
                 # Only over the range our runs cover: the published curves may run longer.
                 reach = max(st for (s, t, _), steps in runs.items() if (s, t) == (suite, task) for st in steps)
                 steps = [st for st in sorted(ref) if st <= reach]
-                ax.plot(steps, [np.mean(ref[s]) for s in steps], ls="--", color=PUBLISHED_COLOUR, lw=1.5,
+                ax.plot(steps, [np.mean(list(ref[s].values())) for s in steps], ls="--", color=PUBLISHED_COLOUR, lw=1.5,
                         label=f"TD-MPC published (n={max(len(v) for v in ref.values())})")
             ax.set_title(task)
             ax.set_xlabel("environment steps")
@@ -244,6 +244,7 @@ def _figures(runs, per_task, across, improvement, published, reps, seed, out):
             ax.axis("off")
         fig.suptitle(f"{suite}: mean and 95% bootstrap CI over seeds")
         written += _save(fig, out, f"curves_{suite}")
+        written += _seed_curves(runs, published, suite, tasks, cols, rows_n, out)
 
         suite_rows = [r for r in across if r["suite"] == suite]
         if suite_rows:
@@ -277,6 +278,40 @@ def _figures(runs, per_task, across, improvement, published, reps, seed, out):
             ax.set_title(f"{suite}: probability of improvement")
             written += _save(fig, out, f"probability_of_improvement_{suite}")
     return written
+
+
+def _seed_curves(runs, published, suite, tasks, cols, rows_n, out):
+    """Every seed's own curve, thin, beside the published seeds (dashed), per task."""
+    fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        reach = 0
+        for algo in _ordered({a for s, t, a in runs if (s, t) == (suite, task)}):
+            steps = runs[(suite, task, algo)]
+            reach = max(reach, max(steps))
+            for i, seed in enumerate(sorted(set().union(*[set(v) for v in steps.values()]))):
+                x = [st for st in sorted(steps) if seed in steps[st]]
+                ax.plot(x, [steps[st][seed][0] for st in x], color=_colour(algo), lw=1.2, alpha=0.8,
+                        label=_label(algo) if i == 0 else None)
+        ref = published.get(task)
+        if ref:
+            by_seed = defaultdict(dict)
+            for st, seeds in ref.items():
+                for seed, v in seeds.items():
+                    by_seed[seed][st] = v
+            for i, (_, curve) in enumerate(sorted(by_seed.items())):
+                x = [st for st in sorted(curve) if st <= reach]
+                ax.plot(x, [curve[st] for st in x], ls="--", color=PUBLISHED_COLOUR, lw=0.9, alpha=0.7,
+                        label="TD-MPC published" if i == 0 else None)
+        ax.set_title(task)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("success rate" if task.startswith("mw:") else "episode return")
+        ax.xaxis.set_major_formatter(STEPS)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, frameon=False)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    fig.suptitle(f"{suite}: every seed")
+    return _save(fig, out, f"seeds_{suite}")
 
 
 def _performance_profile(runs, suite, reps, seed, out):
@@ -351,7 +386,7 @@ def _summary(runs, per_task, across, common, improvement, published, at_steps, r
                        f"[{_fmt(r['mean_ci_low'])}, {_fmt(r['mean_ci_high'])}] |")
                 if published:
                     ref = published.get(task, {}).get(step)
-                    row += f" {_fmt(float(np.mean(ref)))} ({len(ref)}) |" if ref else " - |"
+                    row += f" {_fmt(float(np.mean(list(ref.values()))))} ({len(ref)}) |" if ref else " - |"
                 lines.append(row)
         lines.append("")
         suite_rows = [r for r in across if r["suite"] == suite]
@@ -389,7 +424,7 @@ def _summary(runs, per_task, across, common, improvement, published, at_steps, r
 
 
 def read_published(path):
-    """A published curve file -> {step: [value per seed]}: the TD-MPC format (seed,step,return)
+    """A published curve file -> {step: {seed: value}}: the TD-MPC format (seed,step,return)
     or the TD-MPC2 format (step,reward,seed or step,success,seed)."""
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
@@ -397,8 +432,8 @@ def read_published(path):
         value = next((c for c in ("return", "reward", "success") if c in columns), None)
         if value is None or not {"step", "seed"} <= columns:
             raise ValueError(f"{path}: expected columns seed,step,return or step,reward|success,seed; got {sorted(columns)}")
-        curve = defaultdict(list)
+        curve = defaultdict(dict)
         for row in reader:
             scale = 100.0 if value == "success" and float(row[value]) > 1.0 else 1.0  # TD-MPC2 success in %
-            curve[int(float(row["step"]))].append(float(row[value]) / scale)
+            curve[int(float(row["step"]))][row["seed"]] = float(row[value]) / scale
     return dict(curve)
