@@ -1,32 +1,23 @@
 //! A fused element-wise kernel where libtorch's CPU kernels cost more than the matrix
-//! products around them: ELU in one pass over the tensor's memory, for tensors that need no
-//! gradient (planning, targets). libtorch's elu goes through Sleef's expm1 and, in bf16,
-//! converts on every pass; this is one read and one write per element, with an exp accurate
-//! to about 2 ulp in f32, vectorised for the CPU it runs on.
+//! products around them: ELU in one pass over a bf16 tensor's memory, for tensors that need
+//! no gradient (planning, targets). libtorch's elu goes through Sleef's expm1 and converts
+//! bf16 to f32 and back on every pass; this is one read and one write per element, computed
+//! in f32 with an exp accurate to a few f32 ulp, vectorised for the CPU it runs on.
 
 use tch::{Device, Kind, Tensor};
 
-/// ELU(x) = x for x > 0, e^x - 1 otherwise, computed in place when `x` is a contiguous f32
-/// or bf16 CPU tensor that needs no gradient; otherwise handed back untouched as `Err`.
+/// ELU(x) = x for x > 0, e^x - 1 otherwise, computed in place when `x` is a contiguous bf16
+/// CPU tensor that needs no gradient; otherwise handed back untouched as `Err`.
 pub fn elu_in_place(x: Tensor) -> Result<Tensor, Tensor> {
     let fits = x.device() == Device::Cpu && !x.requires_grad() && x.is_contiguous();
-    let n = x.numel();
-    match x.kind() {
-        Kind::Float if fits => {
-            // SAFETY: x is a contiguous CPU tensor of n f32 that we own and nothing else reads
-            // while the slice lives.
-            let data = unsafe { std::slice::from_raw_parts_mut(x.data_ptr().cast::<f32>(), n) };
-            dispatch_f32(data);
-            Ok(x)
-        }
-        Kind::BFloat16 if fits => {
-            // SAFETY: as above, n bf16 values seen as their u16 bit patterns.
-            let data = unsafe { std::slice::from_raw_parts_mut(x.data_ptr().cast::<u16>(), n) };
-            dispatch_bf16(data);
-            Ok(x)
-        }
-        _ => Err(x),
+    if !fits || x.kind() != Kind::BFloat16 {
+        return Err(x);
     }
+    // SAFETY: x is a contiguous CPU tensor of numel bf16 values (seen as their u16 bit
+    // patterns) that we own, and nothing else touches it while the slice lives.
+    let data = unsafe { std::slice::from_raw_parts_mut(x.data_ptr().cast::<u16>(), x.numel()) };
+    dispatch_bf16(data);
+    Ok(x)
 }
 
 /// `$name(data)` runs `$kernel` compiled for AVX-512 or AVX2 where the CPU has them (the
@@ -59,7 +50,6 @@ macro_rules! multiversioned {
     };
 }
 
-multiversioned!(dispatch_f32, elu_f32, f32);
 multiversioned!(dispatch_bf16, elu_bf16, u16);
 
 /// e^x for x in [-87, 0]: x = n ln 2 + r with |r| <= ln 2 / 2 (Cody-Waite: ln 2 in two
@@ -89,13 +79,6 @@ fn elu_one(x: f32) -> f32 {
     x.max(exp_non_positive(x.min(0.0)) - 1.0)
 }
 
-#[inline(always)]
-fn elu_f32(data: &mut [f32]) {
-    for x in data {
-        *x = elu_one(*x);
-    }
-}
-
 /// bf16 is the upper half of an f32; back to bf16 by rounding to nearest, ties to even.
 #[inline(always)]
 fn elu_bf16(data: &mut [u16]) {
@@ -114,13 +97,12 @@ mod tests {
     }
 
     #[test]
-    fn f32_elu_matches_libtorch_to_a_few_ulp() {
-        let x = grid(Kind::Float);
-        let want = x.elu();
-        let got = elu_in_place(x.copy()).unwrap();
-        let err = f64::try_from((&got - &want).abs().max()).unwrap();
-        assert!(err < 3e-7, "max abs error {err}");
-        assert!(got.allclose(&want, 1e-6, 1e-7, false));
+    fn the_exp_is_accurate_to_a_few_f32_ulp() {
+        let worst = (0..=870_000)
+            .map(|i| -(i as f32) * 1e-4)
+            .map(|x| ((exp_non_positive(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 4.0 * f32::EPSILON as f64, "worst relative error {worst}");
     }
 
     #[test]
@@ -136,10 +118,10 @@ mod tests {
 
     #[test]
     fn what_does_not_fit_is_handed_back() {
-        let strided = Tensor::ones([4, 4], (Kind::Float, Device::Cpu)).transpose(0, 1);
+        let strided = Tensor::ones([4, 4], (Kind::BFloat16, Device::Cpu)).transpose(0, 1);
         assert!(elu_in_place(strided).is_err(), "not contiguous");
-        let graph = Tensor::ones([3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let graph = Tensor::ones([3], (Kind::BFloat16, Device::Cpu)).set_requires_grad(true);
         assert!(elu_in_place(graph).is_err(), "needs a gradient");
-        assert!(elu_in_place(Tensor::ones([3], (Kind::Double, Device::Cpu))).is_err(), "f64");
+        assert!(elu_in_place(Tensor::ones([3], (Kind::Float, Device::Cpu))).is_err(), "f32");
     }
 }

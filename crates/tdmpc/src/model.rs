@@ -40,14 +40,21 @@ impl Dense {
     }
 }
 
-/// ELU. Where no gradient is needed it runs as one fused pass over the tensor
-/// ([`kernels::elu_in_place`]): libtorch's elu goes through expm1 and was the largest single
-/// cost of planning. With a gradient the native op keeps the backward pass to one kernel.
+/// ELU. libtorch's elu goes through expm1 and was the largest single cost of planning, so
+/// where no gradient is needed: bf16 runs our fused one-pass kernel ([`kernels::elu_in_place`]),
+/// f32 runs max(x, exp(min(x, 0)) - 1) in libtorch's (multi-threaded) kernels, the same
+/// function since e^x - 1 >= x. Measured (results/perf/README.md): the kernel halves bf16's
+/// ELU cost, while in f32 at 2 threads libtorch's parallel passes beat one thread's fused pass.
+/// With a gradient the native op keeps the backward pass to one kernel.
 fn elu(x: Tensor) -> Tensor {
     if x.requires_grad() {
         return x.elu();
     }
-    kernels::elu_in_place(x).unwrap_or_else(|x| x.elu())
+    kernels::elu_in_place(x).unwrap_or_else(|x| {
+        let mut y = x.clamp_max(0.0);
+        let _ = y.exp_().g_sub_scalar_(1.0).clamp_min_tensor_(&x);
+        y
+    })
 }
 
 /// Linear -> ELU -> Linear -> ELU -> Linear: the shape of d, R and pi.
@@ -246,10 +253,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn elu_takes_the_fused_kernel_without_a_gradient_and_the_native_op_with_one() {
+    fn elu_without_a_gradient_is_elu_and_with_one_keeps_its_graph() {
         let x = Tensor::linspace(-30.0, 5.0, 7001, (Kind::Float, tch::Device::Cpu));
         let err = f64::try_from((elu(x.copy()) - x.elu()).abs().max()).unwrap();
-        assert!(err < 1e-6, "max |fast - elu| = {err}");
+        assert!(err < 1e-6, "f32: max |ours - elu| = {err}");
+        let xb = x.to_kind(Kind::BFloat16);
+        let rel = f64::try_from(((elu(xb.copy()) - xb.elu()).abs() / (xb.elu().abs() + 1e-3)).max()).unwrap();
+        assert!(rel <= 2f64.powi(-7), "bf16: within one bf16 ulp, got {rel}");
         let g = x.set_requires_grad(true);
         assert!(elu(g).requires_grad(), "with a gradient the native op is used");
     }
