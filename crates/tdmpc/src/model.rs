@@ -42,10 +42,10 @@ impl Dense {
 
 /// ELU. libtorch's elu goes through expm1 and was the largest single cost of planning, so
 /// where no gradient is needed: bf16 runs our fused one-pass kernel ([`kernels::elu_in_place`]),
-/// f32 runs max(x, exp(min(x, 0)) - 1) in libtorch's (multi-threaded) kernels, the same
-/// function since e^x - 1 >= x. Measured (results/perf/README.md): the kernel halves bf16's
-/// ELU cost, while in f32 at 2 threads libtorch's parallel passes beat one thread's fused pass.
-/// With a gradient the native op keeps the backward pass to one kernel.
+/// f32 runs max(x, exp(min(x, 0)) - 1) in libtorch's kernels, the same function since
+/// e^x - 1 >= x. Measured (results/perf/README.md): the kernel cut bf16 planning by a third;
+/// in f32 it made no difference (plan 127.7 vs 127.6 ms at 2 threads), so f32 stays on
+/// libtorch. With a gradient the native op keeps the backward pass to one kernel.
 fn elu(x: Tensor) -> Tensor {
     if x.requires_grad() {
         return x.elu();
