@@ -234,15 +234,8 @@ def _figures(runs, per_task, across, improvement, published, reps, seed, out):
                 steps = [st for st in sorted(ref) if st <= reach]
                 ax.plot(steps, [np.mean(list(ref[s].values())) for s in steps], ls="--", color=PUBLISHED_COLOUR, lw=1.5,
                         label=f"TD-MPC published (n={max(len(v) for v in ref.values())})")
-            ax.set_title(task)
-            ax.set_xlabel("environment steps")
-            ax.set_ylabel("success rate" if task.startswith("mw:") else "episode return")
-            ax.xaxis.set_major_formatter(STEPS)
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=8, frameon=False)
-        for ax in list(axes.flat)[len(tasks):]:
-            ax.axis("off")
-        fig.suptitle(f"{suite}: mean and 95% bootstrap CI over seeds")
+            _label_task_axes(ax, task)
+        _finish_task_grid(fig, axes, len(tasks), f"{suite}: mean and 95% bootstrap CI over seeds")
         written += _save(fig, out, f"curves_{suite}")
         written += _seed_curves(runs, published, suite, tasks, cols, rows_n, out)
 
@@ -280,6 +273,23 @@ def _figures(runs, per_task, across, improvement, published, reps, seed, out):
     return written
 
 
+def _label_task_axes(ax, task):
+    """Title, units, step ticks, grid and legend of one task's panel."""
+    ax.set_title(task)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate" if task.startswith("mw:") else "episode return")
+    ax.xaxis.set_major_formatter(STEPS)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, frameon=False)
+
+
+def _finish_task_grid(fig, axes, used, title):
+    """Blank the panels past the last task and title the figure."""
+    for ax in list(axes.flat)[used:]:
+        ax.axis("off")
+    fig.suptitle(title)
+
+
 def _seed_curves(runs, published, suite, tasks, cols, rows_n, out):
     """Every seed's own curve, thin, beside the published seeds (dashed), per task."""
     fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
@@ -302,15 +312,8 @@ def _seed_curves(runs, published, suite, tasks, cols, rows_n, out):
                 x = [st for st in sorted(curve) if st <= reach]
                 ax.plot(x, [curve[st] for st in x], ls="--", color=PUBLISHED_COLOUR, lw=0.9, alpha=0.7,
                         label="TD-MPC published" if i == 0 else None)
-        ax.set_title(task)
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("success rate" if task.startswith("mw:") else "episode return")
-        ax.xaxis.set_major_formatter(STEPS)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, frameon=False)
-    for ax in list(axes.flat)[len(tasks):]:
-        ax.axis("off")
-    fig.suptitle(f"{suite}: every seed")
+        _label_task_axes(ax, task)
+    _finish_task_grid(fig, axes, len(tasks), f"{suite}: every seed")
     return _save(fig, out, f"seeds_{suite}")
 
 
