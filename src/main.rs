@@ -165,28 +165,13 @@ fn parse_key_value(text: &str) -> Result<(String, String), String> {
 }
 
 fn main() -> std::process::ExitCode {
-    keep_freed_memory();
+    tdmpc::keep_freed_memory();
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
-    }
-}
-
-/// libtorch allocates every intermediate tensor afresh from malloc. Planning and updates free
-/// and reallocate the same few megabytes hundreds of times per agent step; with glibc's
-/// defaults those blocks are mmap-ed and returned to the kernel each time, and zeroing the
-/// fresh pages took a measured 6% of an agent step. Keep them in the heap instead.
-fn keep_freed_memory() {
-    // 32 MiB is the largest mmap threshold glibc accepts on 64-bit; a [537, 512] f32 tensor is 1 MiB.
-    const MMAP_THRESHOLD: libc::c_int = 32 << 20;
-    const TRIM_THRESHOLD: libc::c_int = 1 << 30;
-    // SAFETY: mallopt only changes allocator thresholds; it is called before any other thread runs.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
     }
 }
 

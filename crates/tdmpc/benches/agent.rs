@@ -1,0 +1,74 @@
+//! Criterion benches of the pieces an agent step is made of, at the default (reference)
+//! config on cartpole-swingup dimensions: the element-wise kernels against libtorch's, one
+//! planning call (one env, and the ten of a batched evaluation) and one update.
+//! `cargo bench -p tdmpc` (TDMPC_BENCH_THREADS sets libtorch's threads, default 1).
+//! The end-to-end numbers committed in results/perf come from `tdmpc-bench perf`.
+
+#![allow(clippy::expect_used)] // a bench that cannot build its agent has nothing to measure
+
+use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use tch::{Device, Kind, Tensor};
+use tdmpc::{Config, Episode, PlanState, Precision, Replay, TdMpc, kernels};
+
+const OBS_DIM: usize = 5;
+const ACTION_DIM: usize = 1;
+
+/// libtorch's threads, and the allocator set up as the CLI sets it.
+fn threads() -> i32 {
+    tdmpc::keep_freed_memory();
+    std::env::var("TDMPC_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(1)
+}
+
+/// ELU over one planning layer's activations (537 trajectories x 512 units) and the ten of
+/// a batched evaluation, in bf16: ours in place against libtorch's.
+fn elu(c: &mut Criterion) {
+    tch::set_num_threads(threads());
+    let mut group = c.benchmark_group("elu_bf16");
+    for rows in [537, 5370] {
+        let x = Tensor::randn([rows, 512], (Kind::BFloat16, Device::Cpu));
+        group.bench_function(format!("ours_{rows}x512"), |b| {
+            b.iter_batched(|| x.copy(), |x| kernels::elu_in_place(x).is_ok(), BatchSize::SmallInput)
+        });
+        group.bench_function(format!("libtorch_{rows}x512"), |b| b.iter(|| x.elu()));
+    }
+    group.finish();
+}
+
+fn agent(precision: Precision) -> (TdMpc, Replay, usize) {
+    tch::set_num_threads(threads());
+    tch::manual_seed(0);
+    let cfg = Config { precision, update_precision: precision, ..Config::default() };
+    let mut replay = Replay::new(20_000, OBS_DIM, ACTION_DIM, cfg.horizon, cfg.per_alpha, cfg.per_beta);
+    for _ in 0..20 {
+        let t = 125;
+        let noise = |n: usize| (0..n).map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0).collect::<Vec<f32>>();
+        replay.push(&Episode {
+            obs: noise((t + 1) * OBS_DIM),
+            actions: noise(t * ACTION_DIM),
+            rewards: noise(t),
+            terminated: false,
+        });
+    }
+    // Past both schedules: the full horizon, as for most of a run.
+    let step = cfg.horizon_schedule.duration.max(cfg.std_schedule.duration) + 1;
+    let agent = TdMpc::new(OBS_DIM, ACTION_DIM, cfg, Device::Cpu).expect("the default config is valid");
+    (agent, replay, step)
+}
+
+fn plan_and_update(c: &mut Criterion) {
+    for precision in [Precision::Auto, Precision::Fp32] {
+        let (mut agent, mut replay, step) = agent(precision);
+        let mut group = c.benchmark_group(format!("agent_{}", precision.name()));
+        group.sample_size(10);
+        for envs in [1, 10] {
+            let obs = Tensor::randn([envs, OBS_DIM as i64], (Kind::Float, Device::Cpu));
+            let mut states: Vec<PlanState> = (0..envs as u64).map(PlanState::new).collect();
+            group.bench_function(format!("plan_{envs}_envs"), |b| b.iter(|| agent.act(&obs, &mut states, step, true)));
+        }
+        group.bench_function("update", |b| b.iter(|| agent.update(&mut replay)));
+        group.finish();
+    }
+}
+
+criterion_group!(benches, elu, plan_and_update);
+criterion_main!(benches);
