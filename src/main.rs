@@ -309,8 +309,12 @@ fn run(cli: Cli) -> Result<()> {
             gym::python::init(cli.venv.as_deref())?;
             let out = out.unwrap_or_else(|| runs.join("report"));
             let opts = suite::report::ReportOptions { out, reps: reps.max(1), seed, at_steps: at, reference };
-            for file in suite::report::report(&runs, &opts)? {
+            let written = suite::report::report(&runs, &opts)?;
+            for file in written.files {
                 println!("{file}");
+            }
+            for path in written.unevaluated {
+                eprintln!("note: {} holds no evaluation yet: left out of the report", path.display());
             }
             Ok(())
         }

@@ -2,17 +2,13 @@
 
 #![allow(clippy::unwrap_used)] // test helpers: a failure here is a test failure
 
+mod common;
+
+use common::{tempdir, text};
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
-
-fn tempdir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tdmpc-bench-grid-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// A tiny suite in `dir` whose cells write under dir/runs.
 fn suite(dir: &Path, tasks: &[&str], algos: &[&str], env_steps: u64, eval_every: u64) -> PathBuf {
@@ -59,10 +55,6 @@ fn run(args: &[&str], suite: &Path) -> Output {
     bench(args, suite).output().unwrap()
 }
 
-fn text(out: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
-}
-
 fn rows(path: &Path) -> Vec<Vec<String>> {
     std::fs::read_to_string(path).unwrap().lines().skip(1).map(|l| l.split(',').map(String::from).collect()).collect()
 }
@@ -95,7 +87,7 @@ fn check_complete(dir: &Path, cells: usize, evals: usize) {
 
 #[test]
 fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
-    let dir = tempdir("complete");
+    let dir = tempdir("grid", "complete");
     let suite = suite(&dir, &["gym:Pendulum-v1"], &["tdmpc", "sac"], 400, 200);
     let out = run(&["grid", "--jobs", "2"], &suite);
     assert!(out.status.success(), "{}", text(&out));
@@ -121,7 +113,7 @@ fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
 
 #[test]
 fn a_killed_grid_resumes_with_no_row_lost_or_doubled() {
-    let dir = tempdir("killed");
+    let dir = tempdir("grid", "killed");
     let suite = suite(&dir, &["gym:Pendulum-v1"], &["tdmpc"], 1000, 200);
     let mut grid = bench(&["grid", "--jobs", "2"], &suite).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
     // SIGKILL the supervisor once both cells are well into training, past a checkpoint.
@@ -150,7 +142,7 @@ fn a_killed_grid_resumes_with_no_row_lost_or_doubled() {
 
 #[test]
 fn sigterm_stops_the_grid_and_its_cells_and_a_rerun_completes() {
-    let dir = tempdir("sigterm");
+    let dir = tempdir("grid", "sigterm");
     let suite = suite(&dir, &["gym:Pendulum-v1"], &["tdmpc"], 1000, 200);
     let grid = bench(&["grid", "--jobs", "2"], &suite).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let checkpoint = dir.join("runs/gym-Pendulum-v1/tdmpc/seed_1/checkpoint.ot");
@@ -171,7 +163,7 @@ fn sigterm_stops_the_grid_and_its_cells_and_a_rerun_completes() {
 
 #[test]
 fn a_failing_cell_is_reported_and_the_others_finish() {
-    let dir = tempdir("failing");
+    let dir = tempdir("grid", "failing");
     // CarRacing needs Box2D, which the venv lacks: making it raises inside Python.
     let suite = suite(&dir, &["gym:CarRacing-v3", "gym:Pendulum-v1"], &["tdmpc"], 200, 200);
     let out = run(&["grid", "--jobs", "2"], &suite);
@@ -185,7 +177,7 @@ fn a_failing_cell_is_reported_and_the_others_finish() {
 
 #[test]
 fn bad_suite_files_fail_before_any_cell_starts() {
-    let dir = tempdir("bad");
+    let dir = tempdir("grid", "bad");
     let good = std::fs::read_to_string(suite(&dir, &["gym:Pendulum-v1"], &["tdmpc"], 200, 200)).unwrap();
     let path = dir.join("bad.toml");
     let cases = [

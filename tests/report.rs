@@ -2,16 +2,12 @@
 
 #![allow(clippy::unwrap_used)] // test helpers: a failure here is a test failure
 
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn tempdir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tdmpc-bench-report-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+use common::{tempdir, text};
+use std::collections::HashMap;
+use std::path::Path;
+use std::process::{Command, Output};
 
 /// One run directory whose evaluations (two episodes each) score `returns[i]` at `steps[i]`.
 fn write_run(root: &Path, task: &str, algo: &str, seed: u64, steps: &[u64], returns: &[f64]) {
@@ -29,10 +25,6 @@ fn write_run(root: &Path, task: &str, algo: &str, seed: u64, steps: &[u64], retu
 
 fn bench(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_tdmpc-bench")).args(args).output().unwrap()
-}
-
-fn text(out: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
 }
 
 /// CSV rows as header -> value maps.
@@ -65,7 +57,7 @@ fn rliable_fixture(root: &Path) {
 
 #[test]
 fn aggregates_match_rliables_published_test_values_and_the_figures_are_written() {
-    let dir = tempdir("golden");
+    let dir = tempdir("report", "golden");
     let runs = dir.join("runs");
     rliable_fixture(&runs);
     let out = dir.join("report");
@@ -110,16 +102,20 @@ fn aggregates_match_rliables_published_test_values_and_the_figures_are_written()
 
 #[test]
 fn misaligned_grids_and_missing_seeds_are_reported_not_dropped() {
-    let dir = tempdir("misaligned");
+    let dir = tempdir("report", "misaligned");
     let runs = dir.join("runs");
     let task = "dmc:cartpole-swingup";
     write_run(&runs, task, "tdmpc", 1, &[0, 500, 1000], &[0.0, 400.0, 800.0]);
     write_run(&runs, task, "tdmpc", 2, &[0, 500, 1000], &[0.0, 500.0, 900.0]);
     write_run(&runs, task, "tdmpc", 3, &[0, 1000], &[0.0, 700.0]); // another eval grid
     write_run(&runs, task, "tdmpc", 4, &[0, 500], &[0.0, 300.0]); // stopped early
+    write_run(&runs, task, "tdmpc", 5, &[], &[]); // stopped before its first evaluation
     let out = dir.join("report");
     let result = bench(&["report", runs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--reps", "100"]);
     assert!(result.status.success(), "{}", text(&result));
+    let unevaluated = runs.join("dmc-cartpole-swingup/tdmpc/seed_5/eval.csv");
+    let note = format!("note: {} holds no evaluation yet: left out of the report", unevaluated.display());
+    assert!(String::from_utf8_lossy(&result.stderr).contains(&note), "{}", text(&result));
     let seeds: Vec<(String, String)> =
         table(&out.join("aggregate.csv")).iter().map(|r| (r["env_step"].clone(), r["n_seeds"].clone())).collect();
     let want = [("0", "4"), ("500", "3"), ("1000", "3")].map(|(a, b)| (a.to_string(), b.to_string()));
@@ -133,7 +129,7 @@ fn misaligned_grids_and_missing_seeds_are_reported_not_dropped() {
 
 #[test]
 fn published_curves_in_both_formats_join_the_report() {
-    let dir = tempdir("published");
+    let dir = tempdir("report", "published");
     let runs = dir.join("runs");
     rliable_fixture(&runs);
     let reference = dir.join("reference");
@@ -152,7 +148,7 @@ fn published_curves_in_both_formats_join_the_report() {
 
 #[test]
 fn check_passes_identical_runs_and_fails_a_regression_or_a_missing_cell() {
-    let dir = tempdir("check");
+    let dir = tempdir("report", "check");
     let baseline = dir.join("baseline");
     rliable_fixture(&baseline);
     let run = |runs: &Path| bench(&["check", runs.to_str().unwrap(), "--baseline", baseline.to_str().unwrap()]);

@@ -28,14 +28,28 @@ pub struct Score {
     pub normalised: Option<f64>,
 }
 
-/// Every run under `dir` (any depth), each with its evaluations in env-step order.
-pub fn collect(dir: &Path) -> Result<BTreeMap<RunKey, Vec<Score>>> {
+/// The runs under a directory.
+#[derive(Debug, Default)]
+pub struct Runs {
+    /// Each run's evaluations, in env-step order.
+    pub scores: BTreeMap<RunKey, Vec<Score>>,
+    /// The eval.csv files that hold no evaluation yet (a run stopped before its first one):
+    /// left out of every statistic, and said so.
+    pub unevaluated: Vec<PathBuf>,
+}
+
+/// Every run under `dir` (any depth).
+pub fn collect(dir: &Path) -> Result<Runs> {
     let mut files = Vec::new();
     find_eval_csvs(dir, &mut files)?;
-    let mut runs: BTreeMap<RunKey, Vec<Score>> = BTreeMap::new();
+    let mut runs = Runs::default();
     let mut seen: BTreeMap<RunKey, PathBuf> = BTreeMap::new();
     for path in files {
-        for (key, scores) in read_eval_csv(&path)? {
+        let file_runs = read_eval_csv(&path)?;
+        if file_runs.is_empty() {
+            runs.unevaluated.push(path.clone());
+        }
+        for (key, scores) in file_runs {
             if let Some(other) = seen.insert(key.clone(), path.clone()) {
                 return Err(SuiteError::Invalid(format!(
                     "two run directories hold {} / {} / {} seed {}: {} and {}",
@@ -47,10 +61,10 @@ pub fn collect(dir: &Path) -> Result<BTreeMap<RunKey, Vec<Score>>> {
                     path.display()
                 )));
             }
-            runs.insert(key, scores);
+            runs.scores.insert(key, scores);
         }
     }
-    if runs.is_empty() {
+    if runs.scores.is_empty() {
         return Err(SuiteError::Invalid(format!("{}: no eval.csv with any evaluation under it", dir.display())));
     }
     Ok(runs)
@@ -121,10 +135,17 @@ pub struct ReportOptions {
     pub reference: Option<PathBuf>,
 }
 
+/// What `report` wrote, and the run files it had to leave out.
+#[derive(Debug)]
+pub struct Written {
+    pub files: Vec<String>,
+    /// eval.csv files with no evaluation in them ([`Runs::unevaluated`]).
+    pub unevaluated: Vec<PathBuf>,
+}
+
 /// `tdmpc-bench report`: aggregate.csv, aggregate_tasks.csv, summary.md and the figures.
-/// Returns the files written.
-pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Vec<String>> {
-    let runs = collect(runs_dir)?;
+pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Written> {
+    let Runs { scores: runs, unevaluated } = collect(runs_dir)?;
     let records: Vec<Record> = runs
         .iter()
         .flat_map(|((suite, task, algo, seed), scores)| {
@@ -134,7 +155,7 @@ pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Vec<String>> {
         })
         .collect();
     let tasks: Vec<String> = runs.keys().map(|k| k.1.clone()).collect();
-    Python::attach(|py| {
+    let files = Python::attach(|py| {
         let module = gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?;
         let published = pyo3::types::PyDict::new(py);
         if let Some(dir) = &opts.reference {
@@ -150,7 +171,8 @@ pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Vec<String>> {
             .call_method1("build", (records, out, opts.reps, opts.seed, opts.at_steps.clone(), published))
             .and_then(|written| written.extract())
             .map_err(py_err(py, "building the report"))
-    })
+    })?;
+    Ok(Written { files, unevaluated })
 }
 
 /// (task id, file) for each published curve file in `dir` that names a task of these runs:
@@ -223,7 +245,7 @@ fn mean_std(xs: &[f64]) -> (f64, f64) {
 /// baseline's seeds, floored at 5% of the baseline mean's magnitude (so that a baseline with
 /// identical seeds does not turn float noise into failures). Missing cells fail too.
 pub fn check(runs_dir: &Path, baseline_dir: &Path, tolerance: f64) -> Result<Vec<Verdict>> {
-    let (new, baseline) = (collect(runs_dir)?, collect(baseline_dir)?);
+    let (new, baseline) = (collect(runs_dir)?.scores, collect(baseline_dir)?.scores);
     // (task, algo) -> the baseline's runs of it, one per seed.
     let mut groups: BTreeMap<(String, String), Vec<&Vec<Score>>> = BTreeMap::new();
     for ((_, task, algo, _), scores) in &baseline {
