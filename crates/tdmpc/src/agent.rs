@@ -151,7 +151,12 @@ impl TdMpc {
         let grad_norm = self.model_opt.step(cfg.grad_clip_norm);
         replay.update_priorities(&batch.idxs, &priority.clamp_max(1e4).detach().to_device(Device::Cpu));
 
-        let pi = self.update_pi(&self.model.detached(self.update_kind), &zs);
+        let frozen = self.model.detached(self.update_kind);
+        let pi = self.update_pi(&frozen, &zs);
+        if self.plan_kind == self.update_kind && self.plan_kind != Kind::Float {
+            // The snapshot is exactly what the next planning call would cast: keep it.
+            self.planning_copy = Some((frozen, self.policy.detached(self.plan_kind)));
+        }
         self.updates += 1;
         if self.updates.is_multiple_of(self.cfg.update_freq) {
             self.ema_target();
@@ -215,6 +220,7 @@ impl TdMpc {
 
     /// Restore from [`TdMpc::state`].
     pub fn load_state(&mut self, lookup: &dyn Fn(&str) -> Option<Tensor>) -> Result<(), TdmpcError> {
+        self.planning_copy = None;
         let missing = |k: &str| TdmpcError::Checkpoint(format!("no entry {k}"));
         self.updates = lookup("updates").ok_or_else(|| missing("updates"))?.int64_value(&[0]) as usize;
         tch::no_grad(|| -> Result<(), TdmpcError> {
