@@ -131,8 +131,11 @@ impl Default for Config {
             enc_dim: 256,
             mlp_dim: 512,
             latent_dim: 50,
-            precision: Precision::Fp32,
-            update_precision: Precision::Fp32,
+            // Not the reference's fp32: bf16 products where the hardware has them, which
+            // learned the benchmark tasks as the published fp32 runs did, about twice as fast
+            // (results/tdmpc-100k, results/tdmpc-100k-fp32, results/perf).
+            precision: Precision::Auto,
+            update_precision: Precision::Auto,
         }
     }
 }
