@@ -13,16 +13,16 @@ use tdmpc::{Config, Episode, PlanState, Precision, Replay, TdMpc, kernels};
 const OBS_DIM: usize = 5;
 const ACTION_DIM: usize = 1;
 
-/// libtorch's threads, and the allocator set up as the CLI sets it.
-fn threads() -> i32 {
+/// The process as the CLI sets it up: libtorch's threads, and freed memory kept in the heap.
+fn set_up_process() {
     tdmpc::keep_freed_memory();
-    std::env::var("TDMPC_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(1)
+    tch::set_num_threads(std::env::var("TDMPC_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(1));
 }
 
 /// ELU over one planning layer's activations (537 trajectories x 512 units) and the ten of
 /// a batched evaluation, in bf16: ours in place against libtorch's.
 fn elu(c: &mut Criterion) {
-    tch::set_num_threads(threads());
+    set_up_process();
     let mut group = c.benchmark_group("elu_bf16");
     for rows in [537, 5370] {
         let x = Tensor::randn([rows, 512], (Kind::BFloat16, Device::Cpu));
@@ -35,7 +35,7 @@ fn elu(c: &mut Criterion) {
 }
 
 fn agent(precision: Precision) -> (TdMpc, Replay, usize) {
-    tch::set_num_threads(threads());
+    set_up_process();
     tch::manual_seed(0);
     let cfg = Config { precision, update_precision: precision, ..Config::default() };
     let mut replay = Replay::new(20_000, OBS_DIM, ACTION_DIM, cfg.horizon, cfg.per_alpha, cfg.per_beta);
