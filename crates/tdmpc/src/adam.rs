@@ -6,6 +6,8 @@
 //! step, so a step is a dozen tensor operations whatever the number of parameters (a loop
 //! over TOLD's 32 parameters cost ~10 operations each).
 
+use std::collections::HashMap;
+
 use tch::{Kind, Tensor, nn};
 
 #[derive(Debug)]
@@ -13,7 +15,8 @@ pub struct Adam {
     lr: f64,
     betas: (f64, f64),
     eps: f64,
-    /// (name, parameter), sorted by name; their elements are laid end to end in `m` and `v`.
+    /// (name, parameter), in the order `step`'s gradients come in; their elements are laid end
+    /// to end in `m` and `v`.
     params: Vec<(String, Tensor)>,
     /// First and second moments of every parameter, flat.
     m: Tensor,
@@ -22,25 +25,29 @@ pub struct Adam {
 }
 
 impl Adam {
-    /// Adam over every trainable variable of `vs` (betas 0.9, 0.999; eps 1e-8).
-    pub fn new(vs: &nn::VarStore, lr: f64) -> Self {
-        let mut params: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, v)| v.requires_grad()).collect();
-        params.sort_by(|a, b| a.0.cmp(&b.0));
+    /// Adam over `params`, variables of `vs`, in the order `step` will be given their
+    /// gradients; each is named by its name in `vs` for checkpoints (betas 0.9, 0.999; eps 1e-8).
+    /// A parameter that is not a variable of `vs` (it has no name) is an error.
+    pub fn new(vs: &nn::VarStore, params: &[&Tensor], lr: f64) -> Result<Self, String> {
+        let names: HashMap<usize, String> =
+            vs.variables().into_iter().map(|(name, v)| (v.data_ptr() as usize, name)).collect();
+        let params = params
+            .iter()
+            .map(|p| match names.get(&(p.data_ptr() as usize)) {
+                Some(name) => Ok((name.clone(), p.shallow_clone())),
+                None => Err(format!("a parameter of shape {:?} is not a variable of the store", p.size())),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         let total: i64 = params.iter().map(|(_, p)| p.numel() as i64).sum();
         let zeros = || Tensor::zeros([total], (Kind::Float, vs.device()));
-        Adam { lr, betas: (0.9, 0.999), eps: 1e-8, params, m: zeros(), v: zeros(), steps: 0 }
+        Ok(Adam { lr, betas: (0.9, 0.999), eps: 1e-8, params, m: zeros(), v: zeros(), steps: 0 })
     }
 
-    pub fn zero_grad(&mut self) {
-        for (_, p) in &mut self.params {
-            p.zero_grad();
-        }
-    }
-
-    /// Scale the gradients so that their joint L2 norm is at most `max_norm`, then take one
-    /// Adam step. Returns the norm before clipping. A parameter without a gradient counts as a
-    /// zero gradient (in TD-MPC every parameter takes part in its loss).
-    pub fn step(&mut self, max_norm: f64) -> f64 {
+    /// Scale `grads` (one per parameter, in order, any float kind) so that their joint L2 norm
+    /// is at most `max_norm`, then take one Adam step. Returns the norm before clipping. An
+    /// undefined gradient counts as zero (in TD-MPC every parameter takes part in its loss).
+    pub fn step(&mut self, grads: &[Tensor], max_norm: f64) -> f64 {
+        assert_eq!(grads.len(), self.params.len(), "one gradient per parameter");
         self.steps += 1;
         let (b1, b2) = self.betas;
         let correction1 = 1.0 - b1.powi(self.steps as i32);
@@ -49,10 +56,8 @@ impl Adam {
             let grads: Vec<Tensor> = self
                 .params
                 .iter()
-                .map(|(_, p)| {
-                    let g = p.grad();
-                    if g.defined() { g.reshape([-1]) } else { p.zeros_like().reshape([-1]) }
-                })
+                .zip(grads)
+                .map(|((_, p), g)| if g.defined() { g.to_kind(Kind::Float).reshape([-1]) } else { p.zeros_like().reshape([-1]) })
                 .collect();
             let mut g = Tensor::cat(&grads, 0);
             let norm = g.norm().double_value(&[]);
@@ -120,10 +125,8 @@ mod tests {
         // moves each coordinate by lr against its sign.
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let x = vs.root().var_copy("x", &Tensor::from_slice(&[1.0f32, -2.0]));
-        let mut adam = Adam::new(&vs, 0.1);
-        adam.zero_grad();
-        (&x * &x).sum(Kind::Float).backward();
-        adam.step(f64::INFINITY);
+        let mut adam = Adam::new(&vs, &[&x], 0.1).unwrap();
+        adam.step(&Tensor::run_backward(&[(&x * &x).sum(Kind::Float)], &[&x], false, false), f64::INFINITY);
         let after = Vec::<f32>::try_from(&x).unwrap();
         assert!((after[0] - 0.9).abs() < 1e-5 && (after[1] + 1.9).abs() < 1e-5, "{after:?}");
         assert_eq!(adam.state().len(), 3);
@@ -136,10 +139,9 @@ mod tests {
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let a = vs.root().var_copy("a", &Tensor::from_slice(&[3.0f32]));
         let b = vs.root().var_copy("b", &Tensor::from_slice(&[4.0f32]));
-        let mut adam = Adam::new(&vs, 0.1);
-        adam.zero_grad();
-        (&a * &a + &b * &b).sum(Kind::Float).backward();
-        let norm = adam.step(5.0);
+        let mut adam = Adam::new(&vs, &[&a, &b], 0.1).unwrap();
+        let grads = Tensor::run_backward(&[(&a * &a + &b * &b).sum(Kind::Float)], &[&a, &b], false, false);
+        let norm = adam.step(&grads, 5.0);
         assert!((norm - 10.0).abs() < 1e-5, "norm before clipping {norm}");
         let m = Vec::<f32>::try_from(&adam.m).unwrap(); // m = (1 - 0.9) * clipped g
         assert!((m[0] - 0.3).abs() < 1e-5 && (m[1] - 0.4).abs() < 1e-5, "{m:?}");
@@ -149,11 +151,10 @@ mod tests {
     fn a_checkpointed_state_restores_the_moments() {
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let x = vs.root().var_copy("x", &Tensor::from_slice(&[1.0f32, -2.0]));
-        let mut adam = Adam::new(&vs, 0.1);
-        (&x * &x).sum(Kind::Float).backward();
-        adam.step(10.0);
+        let mut adam = Adam::new(&vs, &[&x], 0.1).unwrap();
+        adam.step(&Tensor::run_backward(&[(&x * &x).sum(Kind::Float)], &[&x], false, false), 10.0);
         let saved: Vec<(String, Tensor)> = adam.state().into_iter().map(|(k, t)| (k, t.copy())).collect();
-        let mut fresh = Adam::new(&vs, 0.1);
+        let mut fresh = Adam::new(&vs, &[&x], 0.1).unwrap();
         fresh.load_state(&|k| saved.iter().find(|(n, _)| n == k).map(|(_, t)| t.shallow_clone())).unwrap();
         assert_eq!(fresh.steps, 1);
         assert!(fresh.m.equal(&adam.m) && fresh.v.equal(&adam.v));

@@ -8,7 +8,7 @@ use crate::adam::Adam;
 use crate::model::{Policy, Told, mse_rows};
 use crate::planner::{self, Learned, Plan, PlanParams, PlanState};
 use crate::replay::Replay;
-use crate::{Config, TdmpcError};
+use crate::{Config, TdmpcError, parallel};
 
 /// The losses and gradient norm of one update, for train.csv.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -54,8 +54,8 @@ impl TdMpc {
         target_vs.freeze();
         let pi_vs = nn::VarStore::new(device);
         let policy = Policy::new(&pi_vs.root(), action_dim, &cfg);
-        let model_opt = Adam::new(&model_vs, cfg.lr);
-        let pi_opt = Adam::new(&pi_vs, cfg.lr);
+        let model_opt = Adam::new(&model_vs, &model.parameters(), cfg.lr).map_err(TdmpcError::Model)?;
+        let pi_opt = Adam::new(&pi_vs, &policy.parameters(), cfg.lr).map_err(TdmpcError::Model)?;
         let (plan_kind, update_kind) = (cfg.precision.resolve(device), cfg.update_precision.resolve(device));
         Ok(TdMpc {
             cfg,
@@ -97,36 +97,101 @@ impl TdMpc {
     }
 
     /// One gradient update of the model and the policy from a batch of replayed sequences.
+    ///
+    /// Each libtorch thread computes the losses of its share of the batch and their gradients
+    /// w.r.t. leaf copies of the weights ([`Told::leaves`]); the shares' gradients are summed
+    /// here in a fixed order, so the update does not depend on which thread finishes first.
     pub fn update(&mut self, replay: &mut Replay) -> UpdateStats {
         self.planning_copy = None;
-        let cfg = &self.cfg;
-        let batch = replay.sample(cfg.batch_size);
+        let kind = self.update_kind;
+        let batch = replay.sample(self.cfg.batch_size);
         let to = |t: &Tensor| t.to_device(self.device);
-        let (reward, terminal) = (to(&batch.reward), to(&batch.terminal));
         // Products run in the update kind; losses are taken in f32.
-        let (obs, action) = (to(&batch.obs).to_kind(self.update_kind), to(&batch.action).to_kind(self.update_kind));
-        let float = |t: Tensor| t.to_kind(Kind::Float);
-        let horizon = cfg.horizon as i64;
+        let batch = Sequences {
+            obs: to(&batch.obs).to_kind(kind),
+            action: to(&batch.action).to_kind(kind),
+            reward: to(&batch.reward),
+            terminal: to(&batch.terminal),
+            weights: to(&batch.weights),
+            idxs: batch.idxs,
+        };
+        let (horizon, batch_size, action_dim) =
+            (self.cfg.horizon as i64, self.cfg.batch_size as i64, self.policy.action_dim());
         // Every weight cast to the update kind once, not once per use (a no-op in f32).
-        let (model, target) = (self.model.cast(self.update_kind), self.target.detached(self.update_kind));
+        let model = self.model.leaves(kind);
+        let (target, policy) = (self.target.detached(kind), self.policy.detached(kind));
+        // The policy noise of the TD targets, drawn here so that it does not depend on threads.
+        let target_eps = Tensor::randn([horizon, batch_size, action_dim], (Kind::Float, self.device));
+        // SAFETY: model_loss reads the shared copies and the batch, and takes the gradients
+        // of its own loss (autograd.grad), so nothing shared is written.
+        let shares = unsafe {
+            parallel::split_rows(batch_size, |start, len| {
+                let rows = Rows { start, len, of: batch_size };
+                self.model_loss(&model, &target, &policy, &batch, &target_eps, rows)
+            })
+        };
+        let grads = sum_in_order(shares.iter().map(|s| &s.grads));
+        let grad_norm = self.model_opt.step(&grads, self.cfg.grad_clip_norm);
+        // The shares' parts side by side along the batch dimension `dim`.
+        let cat = |part: fn(&ModelShare) -> &Tensor, dim| Tensor::cat(&shares.iter().map(part).collect::<Vec<_>>(), dim);
+        let priority = cat(|s| &s.priority, 0);
+        replay.update_priorities(&batch.idxs, &priority.clamp_max(1e4).to_device(Device::Cpu));
 
-        let batch_size = cfg.batch_size as i64;
+        let frozen = self.model.detached(kind);
+        let zs = cat(|s| &s.latents, 1);
+        let pi = self.update_pi(&frozen, &zs);
+        if self.plan_kind == kind && kind != Kind::Float {
+            // The snapshot is exactly what the next planning call would cast: keep it.
+            self.planning_copy = Some((frozen, self.policy.detached(self.plan_kind)));
+        }
+        self.updates += 1;
+        if self.updates.is_multiple_of(self.cfg.update_freq) {
+            self.ema_target();
+        }
+        let mean = |part: fn(&ModelShare) -> &Tensor| cat(part, 0).mean(Kind::Float).double_value(&[]);
+        UpdateStats {
+            consistency: mean(|s| &s.consistency),
+            reward: mean(|s| &s.reward),
+            value: mean(|s| &s.value),
+            pi,
+            grad_norm,
+        }
+    }
+
+    /// The model loss of batch rows `rows` (sequences of H + 1 observations) and its gradient
+    /// w.r.t. `model`'s leaves. The loss is this share's part of the batch mean, so the
+    /// shares' gradients sum to the whole batch's.
+    fn model_loss(
+        &self,
+        model: &Told,
+        target: &Told,
+        policy: &Policy,
+        batch: &Sequences,
+        target_eps: &Tensor,
+        rows: Rows,
+    ) -> ModelShare {
+        let cfg = &self.cfg;
+        let (horizon, len) = (cfg.horizon as i64, rows.len);
+        let (obs, action) = (rows.of_dim(&batch.obs, 1), rows.of_dim(&batch.action, 1));
+        let (reward, terminal) = (rows.of_dim(&batch.reward, 1), rows.of_dim(&batch.terminal, 1));
+        let float = |t: Tensor| t.to_kind(Kind::Float);
         // The targets depend only on the observed sequence, so all H steps are computed in
         // one batch: the latent targets from the target encoder, and the TD targets
         // r_t + gamma * min Q_target(h(o_t+1), pi(h(o_t+1))), with no bootstrap through a true
         // terminal state (truncations bootstrap).
         let (target_zs, td_targets) = tch::no_grad(|| {
-            let next_obs = obs.narrow(0, 1, horizon).reshape([horizon * batch_size, -1]);
+            let next_obs = obs.narrow(0, 1, horizon).reshape([horizon * len, -1]);
             let online_next = model.encode(&next_obs);
-            let next_q = float(target.min_q(&online_next, &self.policy.act(&online_next, cfg.min_std)));
+            let eps = rows.of_dim(target_eps, 1).reshape([horizon * len, -1]);
+            let next_q = float(target.min_q(&online_next, &policy.act(&online_next, cfg.min_std, &eps)));
             let bootstrap: Tensor = (1.0 - &terminal) * cfg.discount;
-            let td: Tensor = &reward + bootstrap * next_q.reshape([horizon, batch_size, 1]);
-            (float(target.encode(&next_obs)).reshape([horizon, batch_size, -1]), td)
+            let td: Tensor = &reward + bootstrap * next_q.reshape([horizon, len, 1]);
+            (float(target.encode(&next_obs)).reshape([horizon, len, -1]), td)
         });
 
         let mut z = model.encode(&obs.get(0));
         let mut zs = vec![z.detach()];
-        let zeros = || Tensor::zeros([batch_size, 1], (Kind::Float, self.device));
+        let zeros = || Tensor::zeros([len, 1], (Kind::Float, self.device));
         let (mut consistency, mut reward_loss, mut value_loss, mut priority) = (zeros(), zeros(), zeros(), zeros());
         for t in 0..horizon {
             let a = action.get(t);
@@ -144,48 +209,44 @@ impl TdMpc {
         let total = consistency.clamp_max(1e4) * cfg.consistency_coef
             + reward_loss.clamp_max(1e4) * cfg.reward_coef
             + value_loss.clamp_max(1e4) * cfg.value_coef;
-        let weighted = (total.squeeze_dim(1) * to(&batch.weights)).mean(Kind::Float);
-        self.model_opt.zero_grad();
-        // The reference scales this gradient by 1/H with a hook; scaling the loss is the same.
-        (&weighted / horizon as f64).backward();
-        let grad_norm = self.model_opt.step(cfg.grad_clip_norm);
-        replay.update_priorities(&batch.idxs, &priority.clamp_max(1e4).detach().to_device(Device::Cpu));
-
-        let frozen = self.model.detached(self.update_kind);
-        let pi = self.update_pi(&frozen, &zs);
-        if self.plan_kind == self.update_kind && self.plan_kind != Kind::Float {
-            // The snapshot is exactly what the next planning call would cast: keep it.
-            self.planning_copy = Some((frozen, self.policy.detached(self.plan_kind)));
-        }
-        self.updates += 1;
-        if self.updates.is_multiple_of(self.cfg.update_freq) {
-            self.ema_target();
-        }
-        UpdateStats {
-            consistency: consistency.mean(Kind::Float).double_value(&[]),
-            reward: reward_loss.mean(Kind::Float).double_value(&[]),
-            value: value_loss.mean(Kind::Float).double_value(&[]),
-            pi,
-            grad_norm,
+        // The batch mean, and the reference's 1/H gradient scale (a hook there; here the loss).
+        let weighted = (total.squeeze_dim(1) * rows.of_dim(&batch.weights, 0)).sum(Kind::Float);
+        let loss = weighted / (rows.of * horizon) as f64;
+        ModelShare {
+            grads: Tensor::run_backward(&[loss], &model.parameters(), false, false),
+            latents: Tensor::stack(&zs, 0),
+            consistency: consistency.detach(),
+            reward: reward_loss.detach(),
+            value: value_loss.detach(),
+            priority: priority.detach(),
         }
     }
 
-    /// Policy loss: sum_t rho^t mean(-min Q(z_t, pi(z_t))) over the detached latents. Q comes
-    /// from `frozen`, a detached snapshot of the updated model, so Q's parameters take no
-    /// gradient (the reference's track_q_grad(False)) and only pi's optimiser steps.
-    fn update_pi(&mut self, frozen: &Told, zs: &[Tensor]) -> f64 {
+    /// Policy loss: sum_t rho^t mean(-min Q(z_t, pi(z_t))) over the detached latents `zs`
+    /// [H + 1, B, latent]. Q comes from `frozen`, a detached snapshot of the updated model, so
+    /// only pi's optimiser steps (the reference's track_q_grad(False)). Threads share the
+    /// batch as in the model update.
+    fn update_pi(&mut self, frozen: &Told, zs: &Tensor) -> f64 {
         let cfg = &self.cfg;
-        // All H + 1 latents in one batch: loss = -sum_t rho^t mean_b min Q(z_t, pi(z_t)).
-        let (steps, batch) = (zs.len() as i64, zs[0].size()[0]);
-        let z = Tensor::cat(zs, 0);
-        let q = frozen.min_q(&z, &self.policy.act(&z, cfg.min_std)).to_kind(Kind::Float);
+        let (steps, batch) = (zs.size()[0], zs.size()[1]);
+        let policy = self.policy.leaves(self.update_kind);
+        let eps = Tensor::randn([steps, batch, policy.action_dim()], (Kind::Float, self.device));
         let rho: Vec<f32> = (0..steps).map(|t| cfg.rho.powi(t as i32) as f32).collect();
-        let per_step = q.reshape([steps, batch]).mean_dim(1, false, Kind::Float);
-        let loss = -(per_step * Tensor::from_slice(&rho).to_device(self.device)).sum(Kind::Float);
-        self.pi_opt.zero_grad();
-        loss.backward();
-        self.pi_opt.step(cfg.grad_clip_norm);
-        loss.double_value(&[])
+        let rho = Tensor::from_slice(&rho).to_device(self.device);
+        // SAFETY: as in `update`: shared tensors are only read.
+        let shares = unsafe {
+            parallel::split_rows(batch, |start, len| {
+                let rows = Rows { start, len, of: batch };
+                let z = rows.of_dim(zs, 1).reshape([steps * len, -1]);
+                let a = policy.act(&z, cfg.min_std, &rows.of_dim(&eps, 1).reshape([steps * len, -1]));
+                let q = frozen.min_q(&z, &a).to_kind(Kind::Float).reshape([steps, len]);
+                let loss = -(q.sum_dim_intlist(1, false, Kind::Float) / batch as f64 * &rho).sum(Kind::Float);
+                (Tensor::run_backward(&[&loss], &policy.parameters(), false, false), loss.double_value(&[]))
+            })
+        };
+        let grads = sum_in_order(shares.iter().map(|(grads, _)| grads));
+        self.pi_opt.step(&grads, cfg.grad_clip_norm);
+        shares.iter().map(|(_, loss)| loss).sum()
     }
 
     /// target <- (1 - tau) target + tau online, every parameter.
@@ -237,6 +298,59 @@ impl TdMpc {
         }
         Ok(())
     }
+}
+
+/// A replayed batch on the update's device: obs [H + 1, B, obs], action [H, B, A] in the
+/// update kind; reward and terminal [H, B, 1], weights [B] in f32.
+struct Sequences {
+    obs: Tensor,
+    action: Tensor,
+    reward: Tensor,
+    terminal: Tensor,
+    weights: Tensor,
+    idxs: Tensor,
+}
+
+/// One thread's share of a batch of `of` sequences: rows start..start + len.
+#[derive(Debug, Clone, Copy)]
+struct Rows {
+    start: i64,
+    len: i64,
+    of: i64,
+}
+
+impl Rows {
+    /// These rows of `t`, whose batch dimension is `dim`.
+    fn of_dim(&self, t: &Tensor, dim: i64) -> Tensor {
+        t.narrow(dim, self.start, self.len)
+    }
+}
+
+/// What one share of the model update hands back: the gradients (in the order of
+/// [`Told::parameters`]), its detached latents [H + 1, len, latent] for the policy update,
+/// and its per-row losses and priorities [len, 1].
+struct ModelShare {
+    grads: Vec<Tensor>,
+    latents: Tensor,
+    consistency: Tensor,
+    reward: Tensor,
+    value: Tensor,
+    priority: Tensor,
+}
+
+/// The element-wise sum of the shares' gradient lists, in share order, as f32.
+fn sum_in_order<'a>(shares: impl Iterator<Item = &'a Vec<Tensor>>) -> Vec<Tensor> {
+    let mut sum: Vec<Tensor> = Vec::new();
+    for grads in shares {
+        if sum.is_empty() {
+            sum = grads.iter().map(|g| g.to_kind(Kind::Float)).collect();
+        } else {
+            for (total, g) in sum.iter_mut().zip(grads) {
+                *total = &*total + g.to_kind(Kind::Float);
+            }
+        }
+    }
+    sum
 }
 
 #[cfg(test)]
@@ -297,7 +411,7 @@ mod tests {
         randomise(&agent.model_vs, 0.1);
         let before_model = snapshot(&agent.model_vs);
         let before_pi = snapshot(&agent.pi_vs);
-        let zs: Vec<Tensor> = (0..3).map(|_| Tensor::randn([16, 8], (Kind::Float, Device::Cpu))).collect();
+        let zs = Tensor::randn([3, 16, 8], (Kind::Float, Device::Cpu));
         agent.update_pi(&agent.model.detached(Kind::Float), &zs);
         let after_model = snapshot(&agent.model_vs);
         assert!(before_model.iter().zip(&after_model).all(|(a, b)| a.1.equal(&b.1)), "model (incl. Q) unchanged");
@@ -319,10 +433,8 @@ mod tests {
         }
     }
 
-    #[test]
-    fn updates_run_and_move_the_target_every_update_freq() {
-        tch::manual_seed(3);
-        let mut agent = TdMpc::new(2, 1, small(), Device::Cpu).unwrap();
+    /// A replay of four short episodes on a 2-d observation.
+    fn four_episodes() -> Replay {
         let mut replay = Replay::new(200, 2, 1, 5, 0.6, 0.4);
         for e in 0..4 {
             let len = 20;
@@ -333,6 +445,14 @@ mod tests {
                 terminated: e % 2 == 0,
             });
         }
+        replay
+    }
+
+    #[test]
+    fn updates_run_and_move_the_target_every_update_freq() {
+        tch::manual_seed(3);
+        let mut agent = TdMpc::new(2, 1, small(), Device::Cpu).unwrap();
+        let mut replay = four_episodes();
         let target = snapshot(&agent.target_vs);
         let first = agent.update(&mut replay);
         assert!(snapshot(&agent.target_vs).iter().zip(&target).all(|(a, b)| a.1.equal(&b.1)), "no EMA after 1 update");

@@ -9,6 +9,7 @@ pub mod config;
 pub mod flops;
 pub mod kernels;
 pub mod model;
+pub mod parallel;
 pub mod planner;
 pub mod replay;
 
@@ -39,6 +40,8 @@ pub enum TdmpcError {
     Config(String),
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    #[error("model: {0}")]
+    Model(String),
     #[error(transparent)]
     Torch(#[from] tch::TchError),
 }

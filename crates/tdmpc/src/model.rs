@@ -2,9 +2,10 @@
 //! and the policy pi, with the reference's layer shapes and initialisation.
 //!
 //! Parameters are f32 masters. Every layer computes in the kind of its input: a bf16 input
-//! casts the weights to bf16 on the way (autocast by hand). [`Told::cast`] casts every weight
-//! once instead, for an update (gradients flow back through the cast into the f32 masters);
-//! [`Told::detached`] makes a snapshot outside every gradient, for planning and targets.
+//! casts the weights to bf16 on the way (autocast by hand). [`Told::leaves`] casts every
+//! weight once instead, for an update: the copies are leaves of their own, whose gradients
+//! the update takes and hands to the optimiser of the f32 masters; [`Told::detached`] makes
+//! a snapshot outside every gradient, for planning and targets.
 
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
@@ -37,6 +38,10 @@ impl Dense {
 
     fn map(&self, f: &impl Fn(&Tensor) -> Tensor) -> Self {
         Dense { w: f(&self.w), b: f(&self.b) }
+    }
+
+    fn parameters(&self) -> [&Tensor; 2] {
+        [&self.w, &self.b]
     }
 }
 
@@ -79,6 +84,10 @@ impl Mlp {
         let [a, b, c] = &self.0;
         Mlp([a.map(f), b.map(f), c.map(f)])
     }
+
+    fn parameters(&self) -> Vec<&Tensor> {
+        self.0.iter().flat_map(Dense::parameters).collect()
+    }
 }
 
 /// Q(z, a): Linear -> LayerNorm -> tanh -> Linear -> ELU -> Linear(1), last layer zero.
@@ -119,6 +128,13 @@ impl QHead {
             last: self.last.map(f),
         }
     }
+
+    fn parameters(&self) -> Vec<&Tensor> {
+        let mut all = self.first.parameters().to_vec();
+        all.extend([&self.norm.0, &self.norm.1]);
+        all.extend(self.hidden.parameters().into_iter().chain(self.last.parameters()));
+        all
+    }
 }
 
 /// The world model: everything trained by the model loss. pi lives in [`Policy`], its own
@@ -148,9 +164,18 @@ impl Told {
         }
     }
 
-    /// A copy computing in `kind` whose gradients flow back into these weights.
-    pub fn cast(&self, kind: Kind) -> Self {
-        self.map(&|t| t.to_kind(kind))
+    /// A copy computing in `kind` whose weights are new leaves of autograd, in the order of
+    /// [`Told::parameters`]: an update takes the gradients w.r.t. them (autograd.grad).
+    pub fn leaves(&self, kind: Kind) -> Self {
+        self.map(&leaf(kind))
+    }
+
+    /// Every weight, in a fixed order (the gradients' order in an update).
+    pub fn parameters(&self) -> Vec<&Tensor> {
+        let mut all: Vec<&Tensor> = self.h.iter().flat_map(Dense::parameters).collect();
+        all.extend(self.d.parameters().into_iter().chain(self.r.parameters()));
+        all.extend(self.q1.parameters().into_iter().chain(self.q2.parameters()));
+        all
     }
 
     /// A snapshot computing in `kind`, outside every gradient.
@@ -208,23 +233,24 @@ impl Policy {
         Policy { pi: self.pi.map(&|t| t.detach().to_kind(kind)), action_dim: self.action_dim }
     }
 
+    /// As [`Told::leaves`].
+    pub fn leaves(&self, kind: Kind) -> Self {
+        Policy { pi: self.pi.map(&leaf(kind)), action_dim: self.action_dim }
+    }
+
+    /// As [`Told::parameters`].
+    pub fn parameters(&self) -> Vec<&Tensor> {
+        self.pi.parameters()
+    }
+
     pub fn action_dim(&self) -> i64 {
         self.action_dim
     }
 
     /// tanh(pi(z)), plus N(0, std) noise clipped to +-0.3 when std > 0, kept inside [-1, 1]
-    /// (the reference's TruncatedNormal sample); the noise comes from torch's generator.
-    pub fn act(&self, z: &Tensor, std: f64) -> Tensor {
-        let mu = self.pi.forward(z).tanh();
-        if std <= 0.0 {
-            return mu;
-        }
-        let eps = mu.randn_like();
-        perturb(mu, &eps, std)
-    }
-
-    /// [`Policy::act`] with the N(0, 1) draws `eps` ([.., A], f32) supplied by the caller.
-    pub fn act_with(&self, z: &Tensor, std: f64, eps: &Tensor) -> Tensor {
+    /// (the reference's TruncatedNormal sample), with the N(0, 1) draws `eps` ([.., A], f32)
+    /// supplied by the caller.
+    pub fn act(&self, z: &Tensor, std: f64, eps: &Tensor) -> Tensor {
         let mu = self.pi.forward(z).tanh();
         if std <= 0.0 {
             return mu;
@@ -232,6 +258,11 @@ impl Policy {
         let eps = eps.to_kind(mu.kind());
         perturb(mu, &eps, std)
     }
+}
+
+/// A copy of a weight in `kind` that is a leaf of autograd: gradients stop at it.
+fn leaf(kind: Kind) -> impl Fn(&Tensor) -> Tensor {
+    move |t| t.detach().to_kind(kind).set_requires_grad(true)
 }
 
 /// mu + clip(std * eps, +-0.3), clamped inside [-1, 1] with a straight-through gradient, as

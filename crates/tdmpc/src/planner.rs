@@ -6,7 +6,7 @@ use rand_distr::StandardNormal;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use tch::{Kind, Tensor};
 
-use crate::Config;
+use crate::{Config, parallel};
 use crate::model::{Policy, Told};
 
 /// What planning needs of a model: latent dynamics with reward, the policy prior, and the
@@ -41,10 +41,10 @@ impl WorldModel for Learned<'_> {
         (next, reward.to_kind(Kind::Float))
     }
     fn policy(&self, z: &Tensor, eps: &Tensor) -> Tensor {
-        self.policy.act_with(z, self.min_std, eps).to_kind(Kind::Float)
+        self.policy.act(z, self.min_std, eps).to_kind(Kind::Float)
     }
     fn terminal_value(&self, z: &Tensor, eps: &Tensor) -> Tensor {
-        let a = self.policy.act_with(z, self.min_std, eps);
+        let a = self.policy.act(z, self.min_std, eps);
         self.model.min_q(z, &a).to_kind(Kind::Float)
     }
 }
@@ -185,9 +185,17 @@ pub fn plan(model: &impl WorldModel, cfg: &Config, z0: &Tensor, states: &mut [Pl
             actions = Tensor::cat(&[actions, pi.shallow_clone()], 2);
         }
         let eps = on_device(per_env_normal(states, total, action_dim));
-        let value = estimate_value(model, cfg.discount, &z, &actions.reshape([h, envs * total, action_dim]), &eps)
-            .nan_to_num(0.0, None, None)
-            .reshape([envs, total]);
+        let flat_actions = actions.reshape([h, envs * total, action_dim]);
+        // Trajectories are independent: each libtorch thread rolls out its share of them.
+        // SAFETY: estimate_value only reads the model and these inputs; grad mode is set
+        // per thread, so each share sets its own.
+        let values = unsafe {
+            parallel::split_rows(envs * total, |start, len| {
+                let rows = |t: &Tensor, dim| t.narrow(dim, start, len);
+                tch::no_grad(|| estimate_value(model, cfg.discount, &rows(&z, 0), &rows(&flat_actions, 1), &rows(&eps, 0)))
+            })
+        };
+        let value = Tensor::cat(&values, 0).nan_to_num(0.0, None, None).reshape([envs, total]);
         let (elite_value, elite_idx) = value.topk(elites, 1, true, true);
         let gather_idx = elite_idx.unsqueeze(0).unsqueeze(-1).expand([h, envs, elites, action_dim], false);
         elite_actions = actions.gather(2, &gather_idx, false);

@@ -1,0 +1,102 @@
+//! Data parallelism over rows on libtorch's own OpenMP threads.
+//!
+//! libtorch parallelises inside each operation, which pays for large tensors only: planning
+//! runs hundreds of small products and element-wise passes, and profiled at 2 threads the
+//! second thread spent most of the call spinning in libgomp. Splitting the rows instead
+//! (the planner's trajectories are independent) gives each thread long runs of work. Inside
+//! an OpenMP parallel region libtorch and oneDNN run every operation single-threaded, so
+//! the team below (the threads `tch::set_num_threads` sized) is the only parallelism and
+//! nothing is oversubscribed.
+
+use std::ffi::c_void;
+use std::panic::{self, AssertUnwindSafe};
+use std::sync::Mutex;
+
+// libgomp, which libtorch links (torch-sys links it into every binary that uses tch).
+unsafe extern "C" {
+    fn GOMP_parallel(work: unsafe extern "C" fn(*mut c_void), data: *mut c_void, num_threads: u32, flags: u32);
+    fn omp_get_thread_num() -> i32;
+    fn omp_get_num_threads() -> i32;
+}
+
+/// Fewer rows than this per thread are not worth a parallel region.
+const MIN_ROWS_PER_THREAD: i64 = 64;
+
+/// The job one parallel region shares: chunk c covers rows `bounds[c]..bounds[c + 1]`.
+struct Job<'a, T> {
+    work: &'a dyn Fn(i64, i64) -> T,
+    bounds: Vec<i64>,
+    results: Mutex<Vec<Option<std::thread::Result<T>>>>,
+}
+
+/// Each team member computes the chunks c = its number, + team size, ...; a panic is caught
+/// (it must not unwind into C) and raised again on the calling thread.
+unsafe extern "C" fn run_chunks<T>(data: *mut c_void) {
+    // SAFETY: `data` is the &Job that `split_rows` passed to GOMP_parallel, alive until
+    // GOMP_parallel returns, which is after every team member has returned from here.
+    let job = unsafe { &*data.cast::<Job<'_, T>>() };
+    // SAFETY: plain queries of the OpenMP runtime from inside its parallel region.
+    let (member, team) = unsafe { (omp_get_thread_num() as usize, omp_get_num_threads() as usize) };
+    for c in (member..job.bounds.len() - 1).step_by(team.max(1)) {
+        let (start, end) = (job.bounds[c], job.bounds[c + 1]);
+        let result = panic::catch_unwind(AssertUnwindSafe(|| (job.work)(start, end - start)));
+        job.results.lock().unwrap_or_else(|poisoned| poisoned.into_inner())[c] = Some(result);
+    }
+}
+
+/// `work(start, len)` for contiguous chunks of rows 0..rows, one chunk per libtorch thread,
+/// computed on those threads at once; the results in row order. One thread, or too few
+/// rows to share, is one call `work(0, rows)` on this thread.
+///
+/// # Safety
+/// `work` runs on several threads at the same time. It may read tensors it shares with the
+/// caller (libtorch reads are thread-safe: reference counts are atomic) and create new ones,
+/// but must not write to anything shared or rely on thread-local state such as grad mode
+/// (every team member but this thread has libtorch's defaults).
+pub unsafe fn split_rows<T: Send>(rows: i64, work: impl Fn(i64, i64) -> T) -> Vec<T> {
+    let threads = i64::from(tch::get_num_threads()).min(rows / MIN_ROWS_PER_THREAD);
+    if threads <= 1 {
+        return vec![work(0, rows)];
+    }
+    let bounds: Vec<i64> = (0..=threads).map(|c| c * rows / threads).collect();
+    let job = Job { work: &work, results: Mutex::new((0..threads).map(|_| None).collect()), bounds };
+    // SAFETY: run_chunks::<T> reads `job` as the Job<T> it is; GOMP_parallel returns only
+    // when the whole team is done with it.
+    unsafe { GOMP_parallel(run_chunks::<T>, (&raw const job).cast_mut().cast(), threads as u32, 0) };
+    let results = job.results.into_inner().unwrap_or_else(|poisoned| poisoned.into_inner());
+    assert!(results.iter().all(Option::is_some), "every chunk is computed by some team member");
+    results
+        .into_iter()
+        .flatten()
+        .map(|r| r.unwrap_or_else(|payload| panic::resume_unwind(payload)))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind, Tensor};
+
+    #[test]
+    fn chunks_cover_the_rows_in_order_and_match_one_call() {
+        tch::set_num_threads(2);
+        let x = Tensor::randn([1000, 64], (Kind::Float, Device::Cpu));
+        let w = Tensor::randn([64, 32], (Kind::Float, Device::Cpu));
+        // SAFETY: the work reads x and w and makes new tensors.
+        let parts = unsafe { split_rows(1000, |start, len| x.narrow(0, start, len).matmul(&w).tanh()) };
+        assert_eq!(parts.len(), 2, "one chunk per thread");
+        let whole = x.matmul(&w).tanh();
+        assert!(Tensor::cat(&parts, 0).allclose(&whole, 1e-5, 1e-6, false));
+        // SAFETY: as above.
+        let few = unsafe { split_rows(100, |start, len| (start, len)) };
+        assert_eq!(few, vec![(0, 100)], "too few rows to share");
+    }
+
+    #[test]
+    fn a_panic_in_a_chunk_reaches_the_caller() {
+        tch::set_num_threads(2);
+        // SAFETY: the work touches nothing shared.
+        let caught = panic::catch_unwind(|| unsafe { split_rows(512, |start, _| assert!(start == 0, "chunk at {start}")) });
+        assert!(caught.is_err());
+    }
+}

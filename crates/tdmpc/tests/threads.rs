@@ -1,0 +1,83 @@
+//! Work split over libtorch's threads computes what one thread computes. A test binary of its
+//! own, its tests one at a time: libtorch's random generator and thread count are
+//! process-wide, so nothing else may draw from it or set them meanwhile.
+
+#![allow(clippy::unwrap_used)] // test helpers: a failure here is a test failure
+
+use std::sync::Mutex;
+
+use tch::{Device, Tensor};
+use tdmpc::{Config, Episode, PlanState, Precision, Replay, TdMpc, UpdateStats};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn config(precision: Precision) -> Config {
+    Config {
+        enc_dim: 32,
+        mlp_dim: 32,
+        latent_dim: 8,
+        batch_size: 256,
+        num_samples: 256,
+        num_elites: 16,
+        precision,
+        update_precision: precision,
+        ..Config::default()
+    }
+}
+
+fn replay() -> Replay {
+    let mut replay = Replay::new(200, 2, 1, 5, 0.6, 0.4);
+    for e in 0..4 {
+        let len = 20;
+        replay.push(&Episode {
+            obs: (0..=len).flat_map(|t| [t as f32 / 20.0, e as f32]).collect(),
+            actions: (0..len).map(|t| ((t * 7) % 5) as f32 / 5.0 - 0.5).collect(),
+            rewards: (0..len).map(|t| t as f32 / 20.0).collect(),
+            terminated: e % 2 == 0,
+        });
+    }
+    replay
+}
+
+/// The statistics of three updates on `threads` threads, from seed 4. (Not the weights:
+/// Adam's first steps move every weight by about lr whatever its gradient's size, so rounding
+/// differences in near-zero gradients show as lr-sized differences in weights.)
+fn updates(threads: i32) -> Vec<UpdateStats> {
+    tch::set_num_threads(threads);
+    tch::manual_seed(4);
+    let mut agent = TdMpc::new(2, 1, config(Precision::Fp32), Device::Cpu).unwrap();
+    let mut replay = replay();
+    (0..3).map(|_| agent.update(&mut replay)).collect()
+}
+
+#[test]
+fn an_update_split_over_two_threads_matches_one_thread() {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    for (one, two) in updates(1).iter().zip(&updates(2)) {
+        let pairs = [
+            (one.consistency, two.consistency),
+            (one.reward, two.reward),
+            (one.value, two.value),
+            (one.pi, two.pi),
+            (one.grad_norm, two.grad_norm),
+        ];
+        // The shares' gradients are summed in another order than one batch's: rounding only.
+        assert!(pairs.iter().all(|(x, y)| (x - y).abs() <= 1e-4 * x.abs().max(1e-3)), "{one:?} against {two:?}");
+    }
+}
+
+#[test]
+fn a_plan_split_over_two_threads_matches_one_thread() {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    for precision in [Precision::Fp32, Precision::Auto] {
+        tch::manual_seed(5);
+        let mut agent = TdMpc::new(2, 1, config(precision), Device::Cpu).unwrap();
+        let obs = Tensor::from_slice(&[0.3f32, -0.2, 0.1, 0.5]).reshape([2, 2]);
+        let mut plan = |threads| {
+            tch::set_num_threads(threads);
+            agent.act(&obs, &mut [PlanState::new(9), PlanState::new(10)], 10_000, false).std
+        };
+        let (one, two) = (plan(1), plan(2));
+        assert!(one.allclose(&two, 1e-5, 1e-6, false), "{precision:?}: {one} against {two}");
+    }
+}
