@@ -165,7 +165,6 @@ fn parse_key_value(text: &str) -> Result<(String, String), String> {
 }
 
 fn main() -> std::process::ExitCode {
-    tdmpc::keep_freed_memory();
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

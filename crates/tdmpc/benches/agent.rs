@@ -8,14 +8,14 @@
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use tch::{Device, Kind, Tensor};
-use tdmpc::{Config, Episode, PlanState, Precision, Replay, TdMpc, kernels};
+use tdmpc::kernels::{self, Activation};
+use tdmpc::{Config, Episode, PlanState, Precision, Replay, TdMpc};
 
 const OBS_DIM: usize = 5;
 const ACTION_DIM: usize = 1;
 
 /// The process as the CLI sets it up: libtorch's threads, and freed memory kept in the heap.
 fn set_up_process() {
-    tdmpc::keep_freed_memory();
     tch::set_num_threads(std::env::var("TDMPC_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(1));
 }
 
@@ -27,7 +27,7 @@ fn elu(c: &mut Criterion) {
     for rows in [537, 5370] {
         let x = Tensor::randn([rows, 512], (Kind::BFloat16, Device::Cpu));
         group.bench_function(format!("ours_{rows}x512"), |b| {
-            b.iter_batched(|| x.copy(), |x| kernels::elu_in_place(x).is_ok(), BatchSize::SmallInput)
+            b.iter_batched(|| x.copy(), |x| kernels::in_place(Activation::Elu, x).is_ok(), BatchSize::SmallInput)
         });
         group.bench_function(format!("libtorch_{rows}x512"), |b| b.iter(|| x.elu()));
     }

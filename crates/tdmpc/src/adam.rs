@@ -57,7 +57,11 @@ impl Adam {
                 .params
                 .iter()
                 .zip(grads)
-                .map(|((_, p), g)| if g.defined() { g.to_kind(Kind::Float).reshape([-1]) } else { p.zeros_like().reshape([-1]) })
+                .map(
+                    |((_, p), g)| {
+                        if g.defined() { g.to_kind(Kind::Float).reshape([-1]) } else { p.zeros_like().reshape([-1]) }
+                    },
+                )
                 .collect();
             let mut g = Tensor::cat(&grads, 0);
             let norm = g.norm().double_value(&[]);

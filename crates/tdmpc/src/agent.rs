@@ -133,7 +133,8 @@ impl TdMpc {
         let grads = sum_in_order(shares.iter().map(|s| &s.grads));
         let grad_norm = self.model_opt.step(&grads, self.cfg.grad_clip_norm);
         // The shares' parts side by side along the batch dimension `dim`.
-        let cat = |part: fn(&ModelShare) -> &Tensor, dim| Tensor::cat(&shares.iter().map(part).collect::<Vec<_>>(), dim);
+        let cat =
+            |part: fn(&ModelShare) -> &Tensor, dim| Tensor::cat(&shares.iter().map(part).collect::<Vec<_>>(), dim);
         let priority = cat(|s| &s.priority, 0);
         replay.update_priorities(&batch.idxs, &priority.clamp_max(1e4).to_device(Device::Cpu));
 

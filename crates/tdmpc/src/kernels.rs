@@ -1,58 +1,118 @@
-//! A fused element-wise kernel where libtorch's CPU kernels cost more than the matrix
-//! products around them: ELU in one pass over a bf16 tensor's memory, for tensors that need
-//! no gradient (planning, targets). libtorch's elu goes through Sleef's expm1 and converts
-//! bf16 to f32 and back on every pass; this is one read and one write per element, computed
-//! in f32 with an e^x - 1 accurate to 1e-5 (relative), vectorised for the CPU it runs on.
+//! Fused element-wise kernels where libtorch's CPU kernels cost more than the matrix
+//! products around them: the activations ELU and tanh over bf16 tensors, in place for
+//! tensors that need no gradient (planning, targets), and with their derivative for those
+//! that do (the update). libtorch's bf16 elu and tanh go through Sleef's expm1 or MKL's tanh
+//! and convert bf16 to f32 and back on every pass, and their backward passes compute
+//! again; these are one pass each, computed in f32 from an e^x - 1 accurate to 1e-5
+//! (relative), vectorised for the CPU they run on.
 
 use tch::{Device, Kind, Tensor};
 
-/// ELU(x) = x for x > 0, e^x - 1 otherwise, computed in place when `x` is a contiguous bf16
-/// CPU tensor that needs no gradient; otherwise handed back untouched as `Err`.
-pub fn elu_in_place(x: Tensor) -> Result<Tensor, Tensor> {
-    let fits = x.device() == Device::Cpu && !x.requires_grad() && x.is_contiguous();
-    if !fits || x.kind() != Kind::BFloat16 {
+/// An activation the kernels compute.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    /// x for x > 0, e^x - 1 otherwise.
+    Elu,
+    Tanh,
+}
+
+/// Whether `x` is what the kernels handle: a contiguous bf16 CPU tensor.
+fn fits(x: &Tensor) -> bool {
+    x.device() == Device::Cpu && x.kind() == Kind::BFloat16 && x.is_contiguous()
+}
+
+/// `t`'s elements as their bf16 bit patterns.
+///
+/// # Safety
+/// `t` must fit the kernels ([`fits`]), and nothing may write to it while the slice lives.
+unsafe fn bits(t: &Tensor) -> &[u16] {
+    // SAFETY: by the contract, numel bf16 values lie contiguously at data_ptr.
+    unsafe { std::slice::from_raw_parts(t.data_ptr().cast::<u16>(), t.numel()) }
+}
+
+/// As [`bits`], writable.
+///
+/// # Safety
+/// `t` must fit the kernels ([`fits`]), and nothing else may touch it while the slice lives.
+#[allow(clippy::mut_from_ref)] // the tensor's storage is libtorch's, not borrowed from `t`
+unsafe fn bits_mut(t: &Tensor) -> &mut [u16] {
+    // SAFETY: as in `bits`, and by the contract the slice is the only access.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr().cast::<u16>(), t.numel()) }
+}
+
+/// `f(x)` computed in place when `x` is a contiguous bf16 CPU tensor that needs no gradient;
+/// otherwise handed back untouched as `Err`.
+pub fn in_place(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
+    if !fits(&x) || x.requires_grad() {
         return Err(x);
     }
-    // SAFETY: x is a contiguous CPU tensor of numel bf16 values (seen as their u16 bit
-    // patterns) that we own, and nothing else touches it while the slice lives.
-    let data = unsafe { std::slice::from_raw_parts_mut(x.data_ptr().cast::<u16>(), x.numel()) };
-    dispatch_bf16(data);
+    // SAFETY: x fits, and we own it: nothing else touches it meanwhile.
+    let data = unsafe { bits_mut(&x) };
+    match f {
+        Activation::Elu => elu_dispatch(data),
+        Activation::Tanh => tanh_dispatch(data),
+    }
     Ok(x)
 }
 
-/// `$name(data)` runs `$kernel` compiled for AVX-512 or AVX2 (both with FMA) where the CPU
+/// `f(x)` for an `x` with a gradient, when `x` is a contiguous bf16 CPU tensor (else handed
+/// back as `Err`). One pass computes f(x) and f'(x); autograd sees y = x * f'(x) with the
+/// derivative held constant, whose backward pass is exactly f's (dL/dx = dL/dy * f'(x), a
+/// single multiplication), and y's values are then overwritten with f(x). The overwrite is
+/// safe: the product's node keeps only the derivative, not its result.
+pub fn with_gradient(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
+    if !fits(&x) {
+        return Err(x);
+    }
+    let (value, derivative) = tch::no_grad(|| (x.empty_like(), x.empty_like()));
+    // SAFETY: all three fit (empty_like of a contiguous tensor is contiguous); x is only
+    // read, and the two new tensors are ours alone.
+    let (input, out, slope) = unsafe { (bits(&x), bits_mut(&value), bits_mut(&derivative)) };
+    match f {
+        Activation::Elu => elu_with_derivative_dispatch(input, out, slope),
+        Activation::Tanh => tanh_with_derivative_dispatch(input, out, slope),
+    }
+    let mut y = &x * &derivative;
+    tch::no_grad(|| y.copy_(&value));
+    Ok(y)
+}
+
+/// `$name(args)` runs `$kernel` compiled for AVX-512 or AVX2 (both with FMA) where the CPU
 /// has them (the kernel is inlined into each target-feature function, so each copy is
 /// vectorised for its instruction set), else for the baseline x86-64 the binary targets.
 /// The kernel takes `FMA`: whether `madd` may use a fused multiply-add, which without the
 /// instruction would be a libm call.
 macro_rules! multiversioned {
-    ($name:ident, $kernel:ident, $t:ty) => {
-        fn $name(data: &mut [$t]) {
+    ($name:ident, $kernel:ident, ($($arg:ident: $t:ty),*)) => {
+        fn $name($($arg: $t),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512bw,fma")]
-                unsafe fn avx512(data: &mut [$t]) {
-                    $kernel::<true>(data)
+                unsafe fn avx512($($arg: $t),*) {
+                    $kernel::<true>($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2(data: &mut [$t]) {
-                    $kernel::<true>(data)
+                unsafe fn avx2($($arg: $t),*) {
+                    $kernel::<true>($($arg),*)
                 }
                 if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
                     // SAFETY: the CPU has AVX-512F, AVX-512BW and FMA (AVX-512F implies it).
-                    return unsafe { avx512(data) };
+                    return unsafe { avx512($($arg),*) };
                 }
                 if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
                     // SAFETY: the CPU has AVX2 and FMA (checked just above).
-                    return unsafe { avx2(data) };
+                    return unsafe { avx2($($arg),*) };
                 }
             }
-            $kernel::<false>(data)
+            $kernel::<false>($($arg),*)
         }
     };
 }
 
-multiversioned!(dispatch_bf16, elu_bf16, u16);
+multiversioned!(elu_dispatch, elu_bf16, (data: &mut [u16]));
+multiversioned!(tanh_dispatch, tanh_bf16, (data: &mut [u16]));
+multiversioned!(elu_with_derivative_dispatch, elu_with_derivative_bf16, (x: &[u16], value: &mut [u16], derivative: &mut [u16]));
+multiversioned!(tanh_with_derivative_dispatch, tanh_with_derivative_bf16, (x: &[u16], value: &mut [u16], derivative: &mut [u16]));
 
 /// a * b + c, fused where the instruction set has it.
 #[inline(always)]
@@ -60,15 +120,13 @@ fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
     if FMA { a.mul_add(b, c) } else { a * b + c }
 }
 
-/// e^x - 1 for x <= 0. x = n ln 2 + r with |r| <= ln 2 / 2 (Cody-Waite: ln 2 in two parts,
+/// e^x for x <= 0 as (2^n, q) with e^x = 2^n (q + 1): x = n ln 2 + r with |r| <= ln 2 / 2 (Cody-Waite: ln 2 in two parts,
 /// the first exact in few bits, so n * LN2_HI is exact); e^r - 1 = q(r), its degree-5 Taylor
-/// polynomial (relative error < 1e-5, far below bf16's 2^-9); then e^x - 1 = 2^n q + (2^n - 1),
-/// which for n = 0 is q itself, so small |x| keep their relative accuracy (no cancellation
-/// in e^x - 1). 2^n is put straight into the exponent bits. Comparisons are written as
-/// selects (one instruction each, where f32::min/max also handle NaN) and ordered so that
-/// a NaN input still comes out NaN.
+/// polynomial (relative error < 1e-5, far below bf16's 2^-9). 2^n is put straight into the
+/// exponent bits. Comparisons are written as selects (one instruction each, where
+/// f32::min/max also handle NaN) and ordered so that a NaN input still comes out NaN.
 #[inline(always)]
-fn expm1_non_positive<const FMA: bool>(x: f32) -> f32 {
+fn exp_parts_non_positive<const FMA: bool>(x: f32) -> (f32, f32) {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 355.0 / 512.0; // 0.693359375, exact in 9 bits
     const LN2_LO: f32 = -2.121_944_4e-4;
@@ -83,7 +141,14 @@ fn expm1_non_positive<const FMA: bool>(x: f32) -> f32 {
     let q = madd::<FMA>(q * r, r, r);
     // The low bits of `shifted` hold n (two's complement, offset by ROUND's mantissa).
     let n_int = (shifted.to_bits() as i32).wrapping_sub(0x4B40_0000);
-    let scale = f32::from_bits(((n_int + 127) << 23) as u32);
+    (f32::from_bits(((n_int + 127) << 23) as u32), q)
+}
+
+/// e^x - 1 for x <= 0, as 2^n q + (2^n - 1), which for n = 0 is q itself: small |x| keep
+/// their relative accuracy (no cancellation in e^x - 1).
+#[inline(always)]
+fn expm1_non_positive<const FMA: bool>(x: f32) -> f32 {
+    let (scale, q) = exp_parts_non_positive::<FMA>(x);
     madd::<FMA>(scale, q, scale - 1.0)
 }
 
@@ -96,12 +161,67 @@ fn elu_one<const FMA: bool>(x: f32) -> f32 {
     if y > x { y } else { x }
 }
 
-/// bf16 is the upper half of an f32; back to bf16 by rounding to nearest, ties to even.
+/// bf16 is the upper half of an f32.
+#[inline(always)]
+fn from_bf16(b: u16) -> f32 {
+    f32::from_bits(u32::from(b) << 16)
+}
+
+/// Back to bf16 by rounding to nearest, ties to even.
+#[inline(always)]
+fn to_bf16(x: f32) -> u16 {
+    let bits = x.to_bits();
+    ((bits + 0x7FFF + ((bits >> 16) & 1)) >> 16) as u16
+}
+
+/// ELU and its derivative: 1 for x > 0, else e^x (kept apart from ELU(x) + 1, which is 0
+/// once e^x falls below f32's resolution at 1).
+#[inline(always)]
+fn elu_with_derivative<const FMA: bool>(x: f32) -> (f32, f32) {
+    let (scale, q) = exp_parts_non_positive::<FMA>(if x < 0.0 { x } else { 0.0 });
+    let expm1 = madd::<FMA>(scale, q, scale - 1.0);
+    let derivative = if x > 0.0 { 1.0 } else { madd::<FMA>(scale, q, scale) };
+    (if expm1 > x { expm1 } else { x }, derivative)
+}
+
+/// tanh and its derivative from e = e^-2|x|: tanh |x| = (1 - e) / (1 + e) = -(e - 1) / (2 + (e - 1)), with e - 1 from the expm1 form so
+/// that small |x| keep their accuracy, and tanh' = 1 - tanh^2 = 4e / (1 + e)^2, from e itself
+/// so that it keeps its relative accuracy as it vanishes. A NaN x comes out NaN.
+#[inline(always)]
+fn tanh_with_derivative<const FMA: bool>(x: f32) -> (f32, f32) {
+    let (scale, q) = exp_parts_non_positive::<FMA>(-2.0 * x.abs());
+    let (em1, e) = (madd::<FMA>(scale, q, scale - 1.0), madd::<FMA>(scale, q, scale));
+    let one_plus_e = 2.0 + em1;
+    ((-em1 / one_plus_e).copysign(x), 4.0 * e / (one_plus_e * one_plus_e))
+}
+
 #[inline(always)]
 fn elu_bf16<const FMA: bool>(data: &mut [u16]) {
     for b in data {
-        let y = elu_one::<FMA>(f32::from_bits(u32::from(*b) << 16)).to_bits();
-        *b = ((y + 0x7FFF + ((y >> 16) & 1)) >> 16) as u16;
+        *b = to_bf16(elu_one::<FMA>(from_bf16(*b)));
+    }
+}
+
+#[inline(always)]
+fn tanh_bf16<const FMA: bool>(data: &mut [u16]) {
+    for b in data {
+        *b = to_bf16(tanh_with_derivative::<FMA>(from_bf16(*b)).0);
+    }
+}
+
+#[inline(always)]
+fn elu_with_derivative_bf16<const FMA: bool>(x: &[u16], value: &mut [u16], derivative: &mut [u16]) {
+    for ((x, y), d) in x.iter().zip(value).zip(derivative) {
+        let (v, slope) = elu_with_derivative::<FMA>(from_bf16(*x));
+        (*y, *d) = (to_bf16(v), to_bf16(slope));
+    }
+}
+
+#[inline(always)]
+fn tanh_with_derivative_bf16<const FMA: bool>(x: &[u16], value: &mut [u16], derivative: &mut [u16]) {
+    for ((x, y), d) in x.iter().zip(value).zip(derivative) {
+        let (v, slope) = tanh_with_derivative::<FMA>(from_bf16(*x));
+        (*y, *d) = (to_bf16(v), to_bf16(slope));
     }
 }
 
@@ -136,26 +256,71 @@ mod tests {
             assert_eq!(elu(f32::INFINITY), f32::INFINITY);
             assert_eq!(elu(f32::NEG_INFINITY), -1.0);
             assert_eq!(elu(-0.0), 0.0);
+            let tanh = |x: f32| if fma { tanh_with_derivative::<true>(x) } else { tanh_with_derivative::<false>(x) };
+            assert!(tanh(f32::NAN).0.is_nan(), "a NaN must reach the run's NaN check");
+            assert_eq!(tanh(f32::INFINITY).0, 1.0);
+            assert_eq!(tanh(f32::NEG_INFINITY).0, -1.0);
+            assert_eq!(tanh(0.0), (0.0, 1.0));
+        }
+    }
+
+    /// libtorch's activation, the reference the kernels are held to.
+    fn libtorch(f: Activation, x: &Tensor) -> Tensor {
+        match f {
+            Activation::Elu => x.elu(),
+            Activation::Tanh => x.tanh(),
+        }
+    }
+
+    /// How far `got` is beyond `ulps` bf16 ulps (2^-7 relative, at worst) of `want`, or
+    /// beyond `floor` where that is more: <= 0 when within.
+    fn within_ulps(got: &Tensor, want: &Tensor, ulps: f64, floor: f64) -> f64 {
+        let (got, want) = (got.to_kind(Kind::Double), want.to_kind(Kind::Double));
+        let tolerance = (want.abs() * 2f64.powi(-7) * ulps).clamp_min(floor);
+        f64::try_from(((&got - &want).abs() - tolerance).max()).unwrap()
+    }
+
+    #[test]
+    fn activations_round_like_libtorch() {
+        for f in [Activation::Elu, Activation::Tanh] {
+            let x = grid(Kind::BFloat16);
+            // Both round an f32 result to bf16; they may differ by one bf16 ulp at a tie.
+            let excess = within_ulps(&in_place(f, x.copy()).unwrap(), &libtorch(f, &x), 1.0, 1e-30);
+            assert!(excess <= 0.0, "{f:?}: more than one bf16 ulp apart: {excess}");
         }
     }
 
     #[test]
-    fn bf16_elu_rounds_like_libtorch() {
-        let x = grid(Kind::BFloat16);
-        let want = x.elu().to_kind(Kind::Float);
-        let got = elu_in_place(x.copy()).unwrap().to_kind(Kind::Float);
-        // Both round an f32 result to bf16; they may differ by one bf16 ulp at a tie.
-        let ulp = want.abs().clamp_min(1e-30) * 2f64.powi(-7);
-        let excess = f64::try_from(((&got - &want).abs() - ulp).max()).unwrap();
-        assert!(excess <= 0.0, "more than one bf16 ulp apart: {excess}");
+    fn activations_with_a_gradient_have_our_values_and_exact_gradients() {
+        for f in [Activation::Elu, Activation::Tanh] {
+            let x = grid(Kind::BFloat16).set_requires_grad(true);
+            let weights = Tensor::rand([240_001], (Kind::Float, Device::Cpu)).to_kind(Kind::BFloat16);
+            let ours = with_gradient(f, x.shallow_clone()).unwrap();
+            let want_value = in_place(f, x.detach().copy()).unwrap();
+            assert!(ours.detach().equal(&want_value), "{f:?}: the same values as without a gradient");
+            let loss = (&ours * &weights).to_kind(Kind::Float).sum(Kind::Float);
+            let got = Tensor::run_backward(&[loss], &[&x], false, false).remove(0);
+            // The same inputs in f64, through libtorch: f'(x) * w. (libtorch's own bf16 tanh
+            // gradient is 1 - y^2 of the rounded y, 0 once tanh rounds to 1: not a reference.)
+            let exact_x = x.detach().to_kind(Kind::Double).set_requires_grad(true);
+            let exact_loss = (libtorch(f, &exact_x) * weights.to_kind(Kind::Double)).sum(Kind::Double);
+            let want = Tensor::run_backward(&[exact_loss], &[&exact_x], false, false).remove(0);
+            // f'(x) and then f'(x) * w each rounded to bf16: within two bf16 ulps.
+            // Gradients below 1e-15 count as 0: f64's 1 - tanh^2 is 0 for |x| > 19, where
+            // ours is still e.g. 1e-16.
+            let excess = within_ulps(&got, &want, 2.0, 1e-15);
+            assert!(excess <= 0.0, "{f:?}: gradients more than two bf16 ulps from exact: {excess}");
+        }
     }
 
     #[test]
     fn what_does_not_fit_is_handed_back() {
         let strided = Tensor::ones([4, 4], (Kind::BFloat16, Device::Cpu)).transpose(0, 1);
-        assert!(elu_in_place(strided).is_err(), "not contiguous");
+        assert!(in_place(Activation::Elu, strided).is_err(), "not contiguous");
         let graph = Tensor::ones([3], (Kind::BFloat16, Device::Cpu)).set_requires_grad(true);
-        assert!(elu_in_place(graph).is_err(), "needs a gradient");
-        assert!(elu_in_place(Tensor::ones([3], (Kind::Float, Device::Cpu))).is_err(), "f32");
+        assert!(in_place(Activation::Tanh, graph).is_err(), "needs a gradient");
+        assert!(in_place(Activation::Elu, Tensor::ones([3], (Kind::Float, Device::Cpu))).is_err(), "f32");
+        let f32_graph = Tensor::ones([3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        assert!(with_gradient(Activation::Tanh, f32_graph).is_err(), "f32 with a gradient");
     }
 }

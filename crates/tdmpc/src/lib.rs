@@ -18,21 +18,15 @@ pub use config::{Config, Linear, Precision};
 pub use planner::{Plan, PlanParams, PlanState, WorldModel};
 pub use replay::{Batch, Episode, Replay};
 
-/// libtorch allocates every intermediate tensor afresh from malloc. Planning and updates free
-/// and reallocate the same few megabytes hundreds of times per agent step; with glibc's
-/// defaults those blocks are mmap-ed and returned to the kernel each time, and zeroing the
-/// fresh pages took a measured 6% of an agent step. Call this once at start-up to keep them
-/// in the heap instead.
-pub fn keep_freed_memory() {
-    // 32 MiB is the largest mmap threshold glibc accepts on 64-bit; a [537, 512] f32 tensor is 1 MiB.
-    const MMAP_THRESHOLD: libc::c_int = 32 << 20;
-    const TRIM_THRESHOLD: libc::c_int = 1 << 30;
-    // SAFETY: mallopt only changes allocator thresholds, and glibc's is thread-safe.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
-    }
-}
+/// Every allocation of the process goes to mimalloc, libtorch's included (the `override`
+/// build replaces C's malloc and free). libtorch allocates every intermediate tensor afresh:
+/// planning and updates free and reallocate the same few megabytes hundreds of times per
+/// agent step, and with glibc's malloc that cost 7% of the samples of a 2-thread update
+/// (consolidating free chunks in each thread's arena) plus 3% in page faults on memory
+/// handed back to the kernel and taken again. With mimalloc, measured on cartpole-swingup
+/// dimensions at 2 threads: update 81.7 -> 69.5 ms, plan 39.5 -> 35.9 ms (results/perf).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TdmpcError {

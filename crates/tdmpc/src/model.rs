@@ -10,7 +10,8 @@
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
 
-use crate::{Config, kernels};
+use crate::Config;
+use crate::kernels::{self, Activation};
 
 /// y = x W^T + b, computed in the kind of x.
 #[derive(Debug)]
@@ -45,21 +46,31 @@ impl Dense {
     }
 }
 
-/// ELU. libtorch's elu goes through expm1 and was the largest single cost of planning, so
-/// where no gradient is needed: bf16 runs our fused one-pass kernel ([`kernels::elu_in_place`]),
-/// f32 runs max(x, exp(min(x, 0)) - 1) in libtorch's kernels, the same function since
-/// e^x - 1 >= x. Measured (results/perf/README.md): the kernel cut bf16 planning by a third;
-/// in f32 it made no difference (plan 127.7 vs 127.6 ms at 2 threads), so f32 stays on
-/// libtorch. With a gradient the native op keeps the backward pass to one kernel.
+/// `f(x)` by our bf16 kernels where they apply ([`kernels`]: in place without a gradient,
+/// else with the derivative), by `libtorch` otherwise. libtorch's bf16 elu and tanh were the
+/// largest single costs of planning and of the update (results/perf/README.md).
+fn activation(f: Activation, x: Tensor, libtorch: impl Fn(&Tensor) -> Tensor) -> Tensor {
+    let result = if x.requires_grad() { kernels::with_gradient(f, x) } else { kernels::in_place(f, x) };
+    result.unwrap_or_else(|x| libtorch(&x))
+}
+
+/// ELU. Where the kernels do not apply and no gradient is needed (f32) it is computed as
+/// max(x, exp(min(x, 0)) - 1), the same function since e^x - 1 >= x, exp being much cheaper
+/// than libtorch's expm1; in f32 our kernel made no difference (plan 127.7 vs 127.6 ms at 2
+/// threads), so f32 stays on libtorch.
 fn elu(x: Tensor) -> Tensor {
-    if x.requires_grad() {
-        return x.elu();
-    }
-    kernels::elu_in_place(x).unwrap_or_else(|x| {
+    activation(Activation::Elu, x, |x| {
+        if x.requires_grad() {
+            return x.elu();
+        }
         let mut y = x.clamp_max(0.0);
-        let _ = y.exp_().g_sub_scalar_(1.0).clamp_min_tensor_(&x);
+        let _ = y.exp_().g_sub_scalar_(1.0).clamp_min_tensor_(x);
         y
     })
+}
+
+fn tanh(x: Tensor) -> Tensor {
+    activation(Activation::Tanh, x, Tensor::tanh)
 }
 
 /// Linear -> ELU -> Linear -> ELU -> Linear: the shape of d, R and pi.
@@ -113,11 +124,9 @@ impl QHead {
     fn forward(&self, x: &Tensor) -> Tensor {
         let h = self.first.forward(x);
         let kind = h.kind();
-        // Normalised and squashed in f32: libtorch's bf16 tanh is several times slower than
-        // its f32 tanh on CPU, more than the two casts cost.
-        let (w, b) = (self.norm.0.to_kind(Kind::Float), self.norm.1.to_kind(Kind::Float));
-        let h = h.to_kind(Kind::Float).layer_norm([h.size()[h.dim() - 1]], Some(&w), Some(&b), 1e-5, true).tanh();
-        self.last.forward(&elu(self.hidden.forward(&h.to_kind(kind))))
+        let (w, b) = (self.norm.0.to_kind(kind), self.norm.1.to_kind(kind));
+        let h = h.layer_norm([h.size()[h.dim() - 1]], Some(&w), Some(&b), 1e-5, true);
+        self.last.forward(&elu(self.hidden.forward(&tanh(h))))
     }
 
     fn map(&self, f: &impl Fn(&Tensor) -> Tensor) -> Self {

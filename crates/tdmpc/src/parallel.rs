@@ -65,11 +65,7 @@ pub unsafe fn split_rows<T: Send>(rows: i64, work: impl Fn(i64, i64) -> T) -> Ve
     unsafe { GOMP_parallel(run_chunks::<T>, (&raw const job).cast_mut().cast(), threads as u32, 0) };
     let results = job.results.into_inner().unwrap_or_else(|poisoned| poisoned.into_inner());
     assert!(results.iter().all(Option::is_some), "every chunk is computed by some team member");
-    results
-        .into_iter()
-        .flatten()
-        .map(|r| r.unwrap_or_else(|payload| panic::resume_unwind(payload)))
-        .collect()
+    results.into_iter().flatten().map(|r| r.unwrap_or_else(|payload| panic::resume_unwind(payload))).collect()
 }
 
 #[cfg(test)]
@@ -96,7 +92,8 @@ mod tests {
     fn a_panic_in_a_chunk_reaches_the_caller() {
         tch::set_num_threads(2);
         // SAFETY: the work touches nothing shared.
-        let caught = panic::catch_unwind(|| unsafe { split_rows(512, |start, _| assert!(start == 0, "chunk at {start}")) });
+        let caught =
+            panic::catch_unwind(|| unsafe { split_rows(512, |start, _| assert!(start == 0, "chunk at {start}")) });
         assert!(caught.is_err());
     }
 }

@@ -6,8 +6,8 @@ use rand_distr::StandardNormal;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use tch::{Kind, Tensor};
 
-use crate::{Config, parallel};
 use crate::model::{Policy, Told};
+use crate::{Config, parallel};
 
 /// What planning needs of a model: latent dynamics with reward, the policy prior, and the
 /// terminal value. TOLD is one ([`Learned`]); tests plug in models with known optima.
@@ -192,7 +192,9 @@ pub fn plan(model: &impl WorldModel, cfg: &Config, z0: &Tensor, states: &mut [Pl
         let values = unsafe {
             parallel::split_rows(envs * total, |start, len| {
                 let rows = |t: &Tensor, dim| t.narrow(dim, start, len);
-                tch::no_grad(|| estimate_value(model, cfg.discount, &rows(&z, 0), &rows(&flat_actions, 1), &rows(&eps, 0)))
+                tch::no_grad(|| {
+                    estimate_value(model, cfg.discount, &rows(&z, 0), &rows(&flat_actions, 1), &rows(&eps, 0))
+                })
             })
         };
         let value = Tensor::cat(&values, 0).nan_to_num(0.0, None, None).reshape([envs, total]);
