@@ -125,7 +125,7 @@ impl TdMpc {
         // SAFETY: model_loss reads the shared copies and the batch, and takes the gradients
         // of its own loss (autograd.grad), so nothing shared is written.
         let shares = unsafe {
-            parallel::split_rows(batch_size, |start, len| {
+            parallel::split_rows(self.device, batch_size, |start, len| {
                 let rows = Rows { start, len, of: batch_size };
                 self.model_loss(&model, &target, &policy, &batch, &target_eps, rows)
             })
@@ -236,7 +236,7 @@ impl TdMpc {
         let rho = Tensor::from_slice(&rho).to_device(self.device);
         // SAFETY: as in `update`: shared tensors are only read.
         let shares = unsafe {
-            parallel::split_rows(batch, |start, len| {
+            parallel::split_rows(self.device, batch, |start, len| {
                 let rows = Rows { start, len, of: batch };
                 let z = rows.of_dim(zs, 1).reshape([steps * len, -1]);
                 let a = policy.act(&z, cfg.min_std, &rows.of_dim(&eps, 1).reshape([steps * len, -1]));

@@ -12,6 +12,8 @@ use std::ffi::c_void;
 use std::panic::{self, AssertUnwindSafe};
 use std::sync::Mutex;
 
+use tch::Device;
+
 // libgomp, which libtorch links (torch-sys links it into every binary that uses tch).
 unsafe extern "C" {
     fn GOMP_parallel(work: unsafe extern "C" fn(*mut c_void), data: *mut c_void, num_threads: u32, flags: u32);
@@ -45,17 +47,18 @@ unsafe extern "C" fn run_chunks<T>(data: *mut c_void) {
 }
 
 /// `work(start, len)` for contiguous chunks of rows 0..rows, one chunk per libtorch thread,
-/// computed on those threads at once; the results in row order. One thread, or too few
-/// rows to share, is one call `work(0, rows)` on this thread.
+/// computed on those threads at once; the results in row order. One thread, too few rows to
+/// share, or work on another device than the CPU (whose operations are queued for that
+/// device anyway) is one call `work(0, rows)` on this thread.
 ///
 /// # Safety
 /// `work` runs on several threads at the same time. It may read tensors it shares with the
 /// caller (libtorch reads are thread-safe: reference counts are atomic) and create new ones,
 /// but must not write to anything shared or rely on thread-local state such as grad mode
 /// (every team member but this thread has libtorch's defaults).
-pub unsafe fn split_rows<T: Send>(rows: i64, work: impl Fn(i64, i64) -> T) -> Vec<T> {
+pub unsafe fn split_rows<T: Send>(device: Device, rows: i64, work: impl Fn(i64, i64) -> T) -> Vec<T> {
     let threads = i64::from(tch::get_num_threads()).min(rows / MIN_ROWS_PER_THREAD);
-    if threads <= 1 {
+    if threads <= 1 || device != Device::Cpu {
         return vec![work(0, rows)];
     }
     let bounds: Vec<i64> = (0..=threads).map(|c| c * rows / threads).collect();
@@ -71,7 +74,7 @@ pub unsafe fn split_rows<T: Send>(rows: i64, work: impl Fn(i64, i64) -> T) -> Ve
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::{Device, Kind, Tensor};
+    use tch::{Kind, Tensor};
 
     #[test]
     fn chunks_cover_the_rows_in_order_and_match_one_call() {
@@ -79,12 +82,12 @@ mod tests {
         let x = Tensor::randn([1000, 64], (Kind::Float, Device::Cpu));
         let w = Tensor::randn([64, 32], (Kind::Float, Device::Cpu));
         // SAFETY: the work reads x and w and makes new tensors.
-        let parts = unsafe { split_rows(1000, |start, len| x.narrow(0, start, len).matmul(&w).tanh()) };
+        let parts = unsafe { split_rows(Device::Cpu, 1000, |start, len| x.narrow(0, start, len).matmul(&w).tanh()) };
         assert_eq!(parts.len(), 2, "one chunk per thread");
         let whole = x.matmul(&w).tanh();
         assert!(Tensor::cat(&parts, 0).allclose(&whole, 1e-5, 1e-6, false));
         // SAFETY: as above.
-        let few = unsafe { split_rows(100, |start, len| (start, len)) };
+        let few = unsafe { split_rows(Device::Cpu, 100, |start, len| (start, len)) };
         assert_eq!(few, vec![(0, 100)], "too few rows to share");
     }
 
@@ -92,8 +95,9 @@ mod tests {
     fn a_panic_in_a_chunk_reaches_the_caller() {
         tch::set_num_threads(2);
         // SAFETY: the work touches nothing shared.
-        let caught =
-            panic::catch_unwind(|| unsafe { split_rows(512, |start, _| assert!(start == 0, "chunk at {start}")) });
+        let caught = panic::catch_unwind(|| unsafe {
+            split_rows(Device::Cpu, 512, |start, _| assert!(start == 0, "chunk at {start}"))
+        });
         assert!(caught.is_err());
     }
 }
