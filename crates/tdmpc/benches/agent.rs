@@ -1,6 +1,6 @@
 //! Criterion benches of the pieces an agent step is made of, at the default (reference)
-//! config on cartpole-swingup dimensions: the element-wise kernels against libtorch's, one
-//! planning call (one env, and the ten of a batched evaluation) and one update.
+//! config on cartpole-swingup dimensions: the element-wise kernels against libtorch's (with
+//! and without gradients), one planning call (one env, and the ten of a batched evaluation) and one update.
 //! `cargo bench -p tdmpc` (TDMPC_BENCH_THREADS sets libtorch's threads, default 1).
 //! The end-to-end numbers committed in results/perf come from `tdmpc-bench perf`.
 
@@ -14,7 +14,7 @@ use tdmpc::{Config, Episode, PlanState, Precision, Replay, TdMpc};
 const OBS_DIM: usize = 5;
 const ACTION_DIM: usize = 1;
 
-/// The process as the CLI sets it up: libtorch's threads, and freed memory kept in the heap.
+/// libtorch's threads as the CLI sets them (the allocator, mimalloc, comes with the tdmpc crate).
 fn set_up_process() {
     tch::set_num_threads(std::env::var("TDMPC_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(1));
 }
@@ -32,6 +32,29 @@ fn elu(c: &mut Criterion) {
         group.bench_function(format!("libtorch_{rows}x512"), |b| b.iter(|| x.elu()));
     }
     group.finish();
+}
+
+/// ELU and tanh with their gradients over one update layer's activations (512 x 512, bf16):
+/// forward and backward through ours ([`kernels::with_gradient`]) against libtorch's.
+fn activations_with_gradient(c: &mut Criterion) {
+    set_up_process();
+    let mut group = c.benchmark_group("with_gradient_bf16_512x512");
+    let x = Tensor::randn([512, 512], (Kind::BFloat16, Device::Cpu));
+    let upstream = Tensor::randn([512, 512], (Kind::BFloat16, Device::Cpu));
+    for (name, f) in [("elu", Activation::Elu), ("tanh", Activation::Tanh)] {
+        let ours = move |x: Tensor| kernels::with_gradient(f, x).expect("a contiguous bf16 CPU tensor");
+        let theirs = move |x: Tensor| if f == Activation::Elu { x.elu() } else { x.tanh() };
+        group.bench_function(format!("ours_{name}"), |b| b.iter(|| backward_through(&x, &upstream, &ours)));
+        group.bench_function(format!("libtorch_{name}"), |b| b.iter(|| backward_through(&x, &upstream, &theirs)));
+    }
+    group.finish();
+}
+
+/// d(sum(f(x) * upstream))/dx: one forward and one backward pass through `f`.
+fn backward_through(x: &Tensor, upstream: &Tensor, f: &dyn Fn(Tensor) -> Tensor) -> Tensor {
+    let x = x.copy().set_requires_grad(true);
+    let loss = (f(x.shallow_clone()) * upstream).to_kind(Kind::Float).sum(Kind::Float);
+    Tensor::run_backward(&[loss], &[&x], false, false).remove(0)
 }
 
 fn agent(precision: Precision) -> (TdMpc, Replay, usize) {
@@ -70,5 +93,5 @@ fn plan_and_update(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, elu, plan_and_update);
+criterion_group!(benches, elu, activations_with_gradient, plan_and_update);
 criterion_main!(benches);
