@@ -27,7 +27,14 @@ fn elu(c: &mut Criterion) {
     for rows in [537, 5370] {
         let x = Tensor::randn([rows, 512], (Kind::BFloat16, Device::Cpu));
         group.bench_function(format!("ours_{rows}x512"), |b| {
-            b.iter_batched(|| x.copy(), |x| kernels::in_place(Activation::Elu, x).is_ok(), BatchSize::SmallInput)
+            b.iter_batched(
+                || x.copy(),
+                |x| {
+                    // SAFETY: x is a fresh copy that nothing else holds.
+                    unsafe { kernels::in_place(Activation::Elu, x) }.is_ok()
+                },
+                BatchSize::SmallInput,
+            )
         });
         group.bench_function(format!("libtorch_{rows}x512"), |b| b.iter(|| x.elu()));
     }

@@ -6,7 +6,7 @@
 //! step, so a step is a dozen tensor operations whatever the number of parameters (a loop
 //! over TOLD's 32 parameters cost ~10 operations each).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use tch::{Kind, Tensor, nn};
 
@@ -25,12 +25,17 @@ pub struct Adam {
 }
 
 impl Adam {
-    /// Adam over `params`, variables of `vs`, in the order `step` will be given their
-    /// gradients; each is named by its name in `vs` for checkpoints (betas 0.9, 0.999; eps 1e-8).
-    /// A parameter that is not a variable of `vs` (it has no name) is an error.
+    /// Adam over `params`, every trainable variable of `vs` once, in the order `step` will be
+    /// given their gradients; each is named by its name in `vs` for checkpoints (betas 0.9,
+    /// 0.999; eps 1e-8). A parameter that is not a variable of `vs`, or a trainable variable
+    /// left out, is an error.
     pub fn new(vs: &nn::VarStore, params: &[&Tensor], lr: f64) -> Result<Self, String> {
-        let names: HashMap<usize, String> =
-            vs.variables().into_iter().map(|(name, v)| (v.data_ptr() as usize, name)).collect();
+        let names: HashMap<usize, String> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, v)| v.requires_grad())
+            .map(|(name, v)| (v.data_ptr() as usize, name))
+            .collect();
         let params = params
             .iter()
             .map(|p| match names.get(&(p.data_ptr() as usize)) {
@@ -38,6 +43,15 @@ impl Adam {
                 None => Err(format!("a parameter of shape {:?} is not a variable of the store", p.size())),
             })
             .collect::<Result<Vec<_>, _>>()?;
+        let distinct: HashSet<&str> = params.iter().map(|(name, _)| name.as_str()).collect();
+        if distinct.len() != params.len() || distinct.len() != names.len() {
+            return Err(format!(
+                "{} parameters ({} distinct) for the store's {} trainable variables",
+                params.len(),
+                distinct.len(),
+                names.len()
+            ));
+        }
         let total: i64 = params.iter().map(|(_, p)| p.numel() as i64).sum();
         let zeros = || Tensor::zeros([total], (Kind::Float, vs.device()));
         Ok(Adam { lr, betas: (0.9, 0.999), eps: 1e-8, params, m: zeros(), v: zeros(), steps: 0 })
@@ -57,11 +71,13 @@ impl Adam {
                 .params
                 .iter()
                 .zip(grads)
-                .map(
-                    |((_, p), g)| {
-                        if g.defined() { g.to_kind(Kind::Float).reshape([-1]) } else { p.zeros_like().reshape([-1]) }
-                    },
-                )
+                .map(|((name, p), g)| {
+                    if !g.defined() {
+                        return p.zeros_like().reshape([-1]);
+                    }
+                    assert_eq!(g.size(), p.size(), "the gradient of {name} has another shape");
+                    g.to_kind(Kind::Float).reshape([-1])
+                })
                 .collect();
             let mut g = Tensor::cat(&grads, 0);
             let norm = g.norm().double_value(&[]);
@@ -149,6 +165,18 @@ mod tests {
         assert!((norm - 10.0).abs() < 1e-5, "norm before clipping {norm}");
         let m = Vec::<f32>::try_from(&adam.m).unwrap(); // m = (1 - 0.9) * clipped g
         assert!((m[0] - 0.3).abs() < 1e-5 && (m[1] - 0.4).abs() < 1e-5, "{m:?}");
+    }
+
+    #[test]
+    fn every_trainable_variable_once_or_an_error() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let a = vs.root().var_copy("a", &Tensor::from_slice(&[3.0f32]));
+        let b = vs.root().var_copy("b", &Tensor::from_slice(&[4.0f32]));
+        let stranger = Tensor::from_slice(&[1.0f32]);
+        assert!(Adam::new(&vs, &[&a], 0.1).is_err(), "b left out");
+        assert!(Adam::new(&vs, &[&a, &a], 0.1).is_err(), "a twice");
+        assert!(Adam::new(&vs, &[&a, &b, &stranger], 0.1).is_err(), "not a variable of the store");
+        assert!(Adam::new(&vs, &[&b, &a], 0.1).is_ok());
     }
 
     #[test]

@@ -117,17 +117,19 @@ impl TdMpc {
         };
         let (horizon, batch_size, action_dim) =
             (self.cfg.horizon as i64, self.cfg.batch_size as i64, self.policy.action_dim());
-        // Every weight cast to the update kind once, not once per use (a no-op in f32).
+        // Every weight cast to the update kind once, not once per use (in f32 an alias), as a
+        // leaf whose gradient the shares take.
         let model = self.model.leaves(kind);
         let (target, policy) = (self.target.detached(kind), self.policy.detached(kind));
         // The policy noise of the TD targets, drawn here so that it does not depend on threads.
         let target_eps = Tensor::randn([horizon, batch_size, action_dim], (Kind::Float, self.device));
         // SAFETY: model_loss reads the shared copies and the batch, and takes the gradients
-        // of its own loss (autograd.grad), so nothing shared is written.
+        // of its own loss (autograd.grad), so nothing shared is written. Grad mode is per
+        // thread: each share turns it on for itself.
         let shares = unsafe {
             parallel::split_rows(self.device, batch_size, |start, len| {
-                let rows = Rows { start, len, of: batch_size };
-                self.model_loss(&model, &target, &policy, &batch, &target_eps, rows)
+                let rows = Rows { start, len, total: batch_size };
+                tch::with_grad(|| self.model_loss(&model, &target, &policy, &batch, &target_eps, rows))
             })
         };
         let grads = sum_in_order(shares.iter().map(|s| &s.grads));
@@ -212,7 +214,7 @@ impl TdMpc {
             + value_loss.clamp_max(1e4) * cfg.value_coef;
         // The batch mean, and the reference's 1/H gradient scale (a hook there; here the loss).
         let weighted = (total.squeeze_dim(1) * rows.of_dim(&batch.weights, 0)).sum(Kind::Float);
-        let loss = weighted / (rows.of * horizon) as f64;
+        let loss = weighted / (rows.total * horizon) as f64;
         ModelShare {
             grads: Tensor::run_backward(&[loss], &model.parameters(), false, false),
             latents: Tensor::stack(&zs, 0),
@@ -237,12 +239,14 @@ impl TdMpc {
         // SAFETY: as in `update`: shared tensors are only read.
         let shares = unsafe {
             parallel::split_rows(self.device, batch, |start, len| {
-                let rows = Rows { start, len, of: batch };
-                let z = rows.of_dim(zs, 1).reshape([steps * len, -1]);
-                let a = policy.act(&z, cfg.min_std, &rows.of_dim(&eps, 1).reshape([steps * len, -1]));
-                let q = frozen.min_q(&z, &a).to_kind(Kind::Float).reshape([steps, len]);
-                let loss = -(q.sum_dim_intlist(1, false, Kind::Float) / batch as f64 * &rho).sum(Kind::Float);
-                (Tensor::run_backward(&[&loss], &policy.parameters(), false, false), loss.double_value(&[]))
+                let rows = Rows { start, len, total: batch };
+                tch::with_grad(|| {
+                    let z = rows.of_dim(zs, 1).reshape([steps * len, -1]);
+                    let a = policy.act(&z, cfg.min_std, &rows.of_dim(&eps, 1).reshape([steps * len, -1]));
+                    let q = frozen.min_q(&z, &a).to_kind(Kind::Float).reshape([steps, len]);
+                    let loss = -(q.sum_dim_intlist(1, false, Kind::Float) / batch as f64 * &rho).sum(Kind::Float);
+                    (Tensor::run_backward(&[&loss], &policy.parameters(), false, false), loss.double_value(&[]))
+                })
             })
         };
         let grads = sum_in_order(shares.iter().map(|(grads, _)| grads));
@@ -312,12 +316,12 @@ struct Sequences {
     idxs: Tensor,
 }
 
-/// One thread's share of a batch of `of` sequences: rows start..start + len.
+/// One thread's share of a batch of `total` sequences: rows start..start + len.
 #[derive(Debug, Clone, Copy)]
 struct Rows {
     start: i64,
     len: i64,
-    of: i64,
+    total: i64,
 }
 
 impl Rows {
@@ -339,16 +343,18 @@ struct ModelShare {
     priority: Tensor,
 }
 
-/// The element-wise sum of the shares' gradient lists, in share order, as f32.
+/// The element-wise sum of the shares' gradient lists, in share order, as f32. An undefined
+/// gradient (its parameter unused by a share) adds nothing; undefined in every share, it
+/// stays undefined (which the optimiser reads as zero).
 fn sum_in_order<'a>(shares: impl Iterator<Item = &'a Vec<Tensor>>) -> Vec<Tensor> {
     let mut sum: Vec<Tensor> = Vec::new();
     for grads in shares {
         if sum.is_empty() {
-            sum = grads.iter().map(|g| g.to_kind(Kind::Float)).collect();
-        } else {
-            for (total, g) in sum.iter_mut().zip(grads) {
-                *total = &*total + g.to_kind(Kind::Float);
-            }
+            sum = grads.iter().map(|_| Tensor::new()).collect();
+        }
+        for (total, g) in sum.iter_mut().zip(grads).filter(|(_, g)| g.defined()) {
+            let g = g.to_kind(Kind::Float);
+            *total = if total.defined() { &*total + g } else { g };
         }
     }
     sum

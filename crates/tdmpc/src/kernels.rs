@@ -26,6 +26,9 @@ fn fits(x: &Tensor) -> bool {
 /// # Safety
 /// `t` must fit the kernels ([`fits`]), and nothing may write to it while the slice lives.
 unsafe fn bits(t: &Tensor) -> &[u16] {
+    if t.numel() == 0 {
+        return &[]; // an empty tensor's data_ptr may be null
+    }
     // SAFETY: by the contract, numel bf16 values lie contiguously at data_ptr.
     unsafe { std::slice::from_raw_parts(t.data_ptr().cast::<u16>(), t.numel()) }
 }
@@ -36,17 +39,25 @@ unsafe fn bits(t: &Tensor) -> &[u16] {
 /// `t` must fit the kernels ([`fits`]), and nothing else may touch it while the slice lives.
 #[allow(clippy::mut_from_ref)] // the tensor's storage is libtorch's, not borrowed from `t`
 unsafe fn bits_mut(t: &Tensor) -> &mut [u16] {
+    if t.numel() == 0 {
+        return &mut []; // an empty tensor's data_ptr may be null
+    }
     // SAFETY: as in `bits`, and by the contract the slice is the only access.
     unsafe { std::slice::from_raw_parts_mut(t.data_ptr().cast::<u16>(), t.numel()) }
 }
 
 /// `f(x)` computed in place when `x` is a contiguous bf16 CPU tensor that needs no gradient;
 /// otherwise handed back untouched as `Err`.
-pub fn in_place(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
+///
+/// # Safety
+/// The write goes straight to `x`'s memory, past libtorch's version counter: no other handle
+/// to that memory (a view, a shallow clone, a tensor saved for a backward pass) may be used
+/// again expecting the old values, nor touch it meanwhile from another thread.
+pub unsafe fn in_place(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
     if !fits(&x) || x.requires_grad() {
         return Err(x);
     }
-    // SAFETY: x fits, and we own it: nothing else touches it meanwhile.
+    // SAFETY: x fits, and by the contract nothing else touches its memory meanwhile.
     let data = unsafe { bits_mut(&x) };
     match f {
         Activation::Elu => elu_dispatch(data),
@@ -59,7 +70,9 @@ pub fn in_place(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
 /// back as `Err`). One pass computes f(x) and f'(x); autograd sees y = x * f'(x) with the
 /// derivative held constant, whose backward pass is exactly f's (dL/dx = dL/dy * f'(x), a
 /// single multiplication), and y's values are then overwritten with f(x). The overwrite is
-/// safe: the product's node keeps only the derivative, not its result.
+/// safe: the product's node keeps only the derivative, not its result. The derivative is a
+/// constant to autograd, so a gradient of this gradient (double backward) would be wrong:
+/// TD-MPC takes none.
 pub fn with_gradient(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
     if !fits(&x) {
         return Err(x);
@@ -95,8 +108,11 @@ macro_rules! multiversioned {
                 unsafe fn avx2($($arg: $t),*) {
                     $kernel::<true>($($arg),*)
                 }
-                if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
-                    // SAFETY: the CPU has AVX-512F, AVX-512BW and FMA (AVX-512F implies it).
+                if is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx512bw")
+                    && is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the CPU has AVX-512F, AVX-512BW and FMA (checked just above).
                     return unsafe { avx512($($arg),*) };
                 }
                 if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
@@ -167,11 +183,13 @@ fn from_bf16(b: u16) -> f32 {
     f32::from_bits(u32::from(b) << 16)
 }
 
-/// Back to bf16 by rounding to nearest, ties to even.
+/// Back to bf16 by rounding to nearest, ties to even; a NaN stays a (quiet) NaN, which
+/// rounding its bits could turn into an infinity.
 #[inline(always)]
 fn to_bf16(x: f32) -> u16 {
     let bits = x.to_bits();
-    ((bits + 0x7FFF + ((bits >> 16) & 1)) >> 16) as u16
+    let rounded = (bits.wrapping_add(0x7FFF + ((bits >> 16) & 1)) >> 16) as u16;
+    if x.is_nan() { (bits >> 16) as u16 | 0x0040 } else { rounded }
 }
 
 /// ELU and its derivative: 1 for x > 0, else e^x (kept apart from ELU(x) + 1, which is 0
@@ -285,7 +303,7 @@ mod tests {
         for f in [Activation::Elu, Activation::Tanh] {
             let x = grid(Kind::BFloat16);
             // Both round an f32 result to bf16; they may differ by one bf16 ulp at a tie.
-            let excess = within_ulps(&in_place(f, x.copy()).unwrap(), &libtorch(f, &x), 1.0, 1e-30);
+            let excess = within_ulps(&unsafe { in_place(f, x.copy()) }.unwrap(), &libtorch(f, &x), 1.0, 1e-30);
             assert!(excess <= 0.0, "{f:?}: more than one bf16 ulp apart: {excess}");
         }
     }
@@ -296,7 +314,7 @@ mod tests {
             let x = grid(Kind::BFloat16).set_requires_grad(true);
             let weights = Tensor::rand([240_001], (Kind::Float, Device::Cpu)).to_kind(Kind::BFloat16);
             let ours = with_gradient(f, x.shallow_clone()).unwrap();
-            let want_value = in_place(f, x.detach().copy()).unwrap();
+            let want_value = unsafe { in_place(f, x.detach().copy()) }.unwrap();
             assert!(ours.detach().equal(&want_value), "{f:?}: the same values as without a gradient");
             let loss = (&ours * &weights).to_kind(Kind::Float).sum(Kind::Float);
             let got = Tensor::run_backward(&[loss], &[&x], false, false).remove(0);
@@ -316,10 +334,11 @@ mod tests {
     #[test]
     fn what_does_not_fit_is_handed_back() {
         let strided = Tensor::ones([4, 4], (Kind::BFloat16, Device::Cpu)).transpose(0, 1);
-        assert!(in_place(Activation::Elu, strided).is_err(), "not contiguous");
+        // SAFETY (all three): fresh tensors, nothing else holds them.
+        assert!(unsafe { in_place(Activation::Elu, strided) }.is_err(), "not contiguous");
         let graph = Tensor::ones([3], (Kind::BFloat16, Device::Cpu)).set_requires_grad(true);
-        assert!(in_place(Activation::Tanh, graph).is_err(), "needs a gradient");
-        assert!(in_place(Activation::Elu, Tensor::ones([3], (Kind::Float, Device::Cpu))).is_err(), "f32");
+        assert!(unsafe { in_place(Activation::Tanh, graph) }.is_err(), "needs a gradient");
+        assert!(unsafe { in_place(Activation::Elu, Tensor::ones([3], (Kind::Float, Device::Cpu))) }.is_err(), "f32");
         let f32_graph = Tensor::ones([3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         assert!(with_gradient(Activation::Tanh, f32_graph).is_err(), "f32 with a gradient");
     }

@@ -25,6 +25,9 @@ pub use replay::{Batch, Episode, Replay};
 /// (consolidating free chunks in each thread's arena) plus 3% in page faults on memory
 /// handed back to the kernel and taken again. With mimalloc, measured on cartpole-swingup
 /// dimensions at 2 threads: update 81.7 -> 69.5 ms, plan 39.5 -> 35.9 ms (results/perf).
+/// The executable exports the whole malloc family (malloc, calloc, realloc, free,
+/// posix_memalign, aligned_alloc, memalign, valloc, pvalloc, malloc_usable_size, reallocarray;
+/// `nm -D --defined-only`), so extensions Python loads at run time allocate from it too.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 

@@ -48,19 +48,26 @@ impl Dense {
 
 /// `f(x)` by our bf16 kernels where they apply ([`kernels`]: in place without a gradient,
 /// else with the derivative), by `libtorch` otherwise. libtorch's bf16 elu and tanh were the
-/// largest single costs of planning and of the update (results/perf/README.md).
+/// largest single costs of planning and of the update (results/perf/README.md). `x` must be
+/// a fresh result that nothing else holds (every caller passes a layer's output).
 fn activation(f: Activation, x: Tensor, libtorch: impl Fn(&Tensor) -> Tensor) -> Tensor {
-    let result = if x.requires_grad() { kernels::with_gradient(f, x) } else { kernels::in_place(f, x) };
+    let result = if x.requires_grad() {
+        kernels::with_gradient(f, x)
+    } else {
+        // SAFETY: x is a fresh layer output: no other handle to its memory exists.
+        unsafe { kernels::in_place(f, x) }
+    };
     result.unwrap_or_else(|x| libtorch(&x))
 }
 
-/// ELU. Where the kernels do not apply and no gradient is needed (f32) it is computed as
+/// ELU. Where the kernels do not apply, f32 without a gradient is computed as
 /// max(x, exp(min(x, 0)) - 1), the same function since e^x - 1 >= x, exp being much cheaper
-/// than libtorch's expm1; in f32 our kernel made no difference (plan 127.7 vs 127.6 ms at 2
-/// threads), so f32 stays on libtorch.
+/// than libtorch's expm1 (in f32 a kernel of ours made no difference: plan 127.7 vs 127.6 ms
+/// at 2 threads); everything else (a gradient, bf16 on a GPU, where e^x - 1 would round to 0
+/// near 0) takes libtorch's elu.
 fn elu(x: Tensor) -> Tensor {
     activation(Activation::Elu, x, |x| {
-        if x.requires_grad() {
+        if x.requires_grad() || x.kind() != Kind::Float {
             return x.elu();
         }
         let mut y = x.clamp_max(0.0);
@@ -301,6 +308,6 @@ mod tests {
         let rel = f64::try_from(((elu(xb.copy()) - xb.elu()).abs() / (xb.elu().abs() + 1e-3)).max()).unwrap();
         assert!(rel <= 2f64.powi(-7), "bf16: within one bf16 ulp, got {rel}");
         let g = x.set_requires_grad(true);
-        assert!(elu(g).requires_grad(), "with a gradient the native op is used");
+        assert!(elu(g).requires_grad(), "with a gradient, f32 takes libtorch's elu and keeps its graph");
     }
 }

@@ -14,7 +14,12 @@ use std::sync::Mutex;
 
 use tch::Device;
 
-// libgomp, which libtorch links (torch-sys links it into every binary that uses tch).
+// libgomp, which libtorch links (torch-sys links it into every binary that uses tch). This
+// must be the OpenMP runtime libtorch itself runs on, or libtorch would not see our region
+// and would open a team of its own in every member (threads^2 of them): it is with the pip
+// wheel's libtorch, whose libgomp.so.1 is the one torch-sys's -lgomp resolves to (one
+// libgomp.so.1 is loaded). A libtorch built with another runtime (libiomp5, or the official
+// zips' renamed libgomp-<hash>.so.1) would need its own symbols here.
 unsafe extern "C" {
     fn GOMP_parallel(work: unsafe extern "C" fn(*mut c_void), data: *mut c_void, num_threads: u32, flags: u32);
     fn omp_get_thread_num() -> i32;
@@ -46,8 +51,9 @@ unsafe extern "C" fn run_chunks<T>(data: *mut c_void) {
     }
 }
 
-/// `work(start, len)` for contiguous chunks of rows 0..rows, one chunk per libtorch thread,
-/// computed on those threads at once; the results in row order. One thread, too few rows to
+/// `work(start, len)` for contiguous chunks of rows 0..rows, one chunk per libtorch thread
+/// (fewer where a chunk would have under 64 rows), computed on those threads at once; the
+/// results in row order. One thread, too few rows to
 /// share, or work on another device than the CPU (whose operations are queued for that
 /// device anyway) is one call `work(0, rows)` on this thread.
 ///

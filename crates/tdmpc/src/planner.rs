@@ -11,7 +11,8 @@ use crate::{Config, parallel};
 
 /// What planning needs of a model: latent dynamics with reward, the policy prior, and the
 /// terminal value. TOLD is one ([`Learned`]); tests plug in models with known optima.
-pub trait WorldModel {
+/// Planning calls it from several threads at once (`Sync`).
+pub trait WorldModel: Sync {
     fn action_dim(&self) -> i64;
     /// (next latent, predicted reward [N, 1]).
     fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor);
@@ -31,6 +32,11 @@ pub struct Learned<'a> {
     pub policy: &'a Policy,
     pub min_std: f64,
 }
+
+// SAFETY: Learned only reads TOLD's and pi's tensors (libtorch tensors are safe to read from
+// several threads at once; tch does not mark them Sync because it cannot know who writes), and
+// nothing writes to them while a planning call holds the borrow.
+unsafe impl Sync for Learned<'_> {}
 
 impl WorldModel for Learned<'_> {
     fn action_dim(&self) -> i64 {
@@ -187,8 +193,8 @@ pub fn plan(model: &impl WorldModel, cfg: &Config, z0: &Tensor, states: &mut [Pl
         let eps = on_device(per_env_normal(states, total, action_dim));
         let flat_actions = actions.reshape([h, envs * total, action_dim]);
         // Trajectories are independent: each libtorch thread rolls out its share of them.
-        // SAFETY: estimate_value only reads the model and these inputs; grad mode is set
-        // per thread, so each share sets its own.
+        // SAFETY: estimate_value only reads the model (Sync) and these inputs; grad mode is
+        // set per thread, so each share sets its own.
         let values = unsafe {
             parallel::split_rows(device, envs * total, |start, len| {
                 let rows = |t: &Tensor, dim| t.narrow(dim, start, len);

@@ -42,10 +42,10 @@ fn replay() -> Replay {
 /// The statistics of three updates on `threads` threads, from seed 4. (Not the weights:
 /// Adam's first steps move every weight by about lr whatever its gradient's size, so rounding
 /// differences in near-zero gradients show as lr-sized differences in weights.)
-fn updates(threads: i32) -> Vec<UpdateStats> {
+fn updates(precision: Precision, threads: i32) -> Vec<UpdateStats> {
     tch::set_num_threads(threads);
     tch::manual_seed(4);
-    let mut agent = TdMpc::new(2, 1, config(Precision::Fp32), Device::Cpu).unwrap();
+    let mut agent = TdMpc::new(2, 1, config(precision), Device::Cpu).unwrap();
     let mut replay = replay();
     (0..3).map(|_| agent.update(&mut replay)).collect()
 }
@@ -53,16 +53,21 @@ fn updates(threads: i32) -> Vec<UpdateStats> {
 #[test]
 fn an_update_split_over_two_threads_matches_one_thread() {
     let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-    for (one, two) in updates(1).iter().zip(&updates(2)) {
-        let pairs = [
-            (one.consistency, two.consistency),
-            (one.reward, two.reward),
-            (one.value, two.value),
-            (one.pi, two.pi),
-            (one.grad_norm, two.grad_norm),
-        ];
-        // The shares' gradients are summed in another order than one batch's: rounding only.
-        assert!(pairs.iter().all(|(x, y)| (x - y).abs() <= 1e-4 * x.abs().max(1e-3)), "{one:?} against {two:?}");
+    // The shares' gradients are summed in another order than one batch's: rounding only, of
+    // f32 sums in fp32; in bf16 (auto, on a CPU with bf16) each share's gradient is rounded
+    // to bf16 before the sum, a relative 2^-9 per element.
+    for (precision, tolerance) in [(Precision::Fp32, 1e-4), (Precision::Auto, 2e-2)] {
+        for (one, two) in updates(precision, 1).iter().zip(&updates(precision, 2)) {
+            let pairs = [
+                (one.consistency, two.consistency),
+                (one.reward, two.reward),
+                (one.value, two.value),
+                (one.pi, two.pi),
+                (one.grad_norm, two.grad_norm),
+            ];
+            let close = pairs.iter().all(|(x, y)| (x - y).abs() <= tolerance * x.abs().max(1e-3));
+            assert!(close, "{precision:?}: {one:?} against {two:?}");
+        }
     }
 }
 
