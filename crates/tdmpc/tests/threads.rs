@@ -25,15 +25,17 @@ fn config(precision: Precision) -> Config {
     }
 }
 
+/// Four episodes of 20 steps on a 2-d observation, every value a sine wave.
 fn replay() -> Replay {
+    let wave = |n: usize, phase: f32| (0..n).map(|i| (i as f32 * 0.3 + phase).sin()).collect::<Vec<f32>>();
     let mut replay = Replay::new(200, 2, 1, 5, 0.6, 0.4);
     for e in 0..4 {
-        let len = 20;
+        let phase = e as f32;
         replay.push(&Episode {
-            obs: (0..=len).flat_map(|t| [t as f32 / 20.0, e as f32]).collect(),
-            actions: (0..len).map(|t| ((t * 7) % 5) as f32 / 5.0 - 0.5).collect(),
-            rewards: (0..len).map(|t| t as f32 / 20.0).collect(),
-            terminated: e % 2 == 0,
+            obs: wave(42, phase),
+            actions: wave(20, 2.0 * phase),
+            rewards: wave(20, 0.5),
+            terminated: e == 3,
         });
     }
     replay
@@ -55,8 +57,10 @@ fn an_update_split_over_two_threads_matches_one_thread() {
     let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     // The shares' gradients are summed in another order than one batch's: rounding only, of
     // f32 sums in fp32; in bf16 (auto, on a CPU with bf16) each share's gradient is rounded
-    // to bf16 before the sum, a relative 2^-9 per element.
-    for (precision, tolerance) in [(Precision::Fp32, 1e-4), (Precision::Auto, 2e-2)] {
+    // to bf16 before the sum, a relative 2^-9 per element, which Adam's first steps turn into
+    // lr-sized weight differences where a gradient is near 0: hence an absolute floor for
+    // the losses near 0 (pi's, -Q, starts at ~1e-3).
+    for (precision, relative, floor) in [(Precision::Fp32, 1e-4, 1e-3), (Precision::Auto, 2e-2, 1e-1)] {
         for (one, two) in updates(precision, 1).iter().zip(&updates(precision, 2)) {
             let pairs = [
                 (one.consistency, two.consistency),
@@ -65,7 +69,7 @@ fn an_update_split_over_two_threads_matches_one_thread() {
                 (one.pi, two.pi),
                 (one.grad_norm, two.grad_norm),
             ];
-            let close = pairs.iter().all(|(x, y)| (x - y).abs() <= tolerance * x.abs().max(1e-3));
+            let close = pairs.iter().all(|(x, y)| (x - y).abs() <= relative * x.abs().max(floor));
             assert!(close, "{precision:?}: {one:?} against {two:?}");
         }
     }
