@@ -76,6 +76,15 @@ fn an_update_split_over_two_threads_matches_one_thread() {
 }
 
 #[test]
+fn a_split_update_is_deterministic() {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    // Fixed share boundaries and a fixed summation order: the same bits every time.
+    for precision in [Precision::Fp32, Precision::Auto] {
+        assert_eq!(updates(precision, 2), updates(precision, 2), "{precision:?}");
+    }
+}
+
+#[test]
 fn a_plan_split_over_two_threads_matches_one_thread() {
     let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     for precision in [Precision::Fp32, Precision::Auto] {
