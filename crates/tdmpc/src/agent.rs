@@ -6,9 +6,10 @@ use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::model::{Policy, Told, mse_rows};
+use crate::parallel::{self, Rows};
 use crate::planner::{self, Learned, Plan, PlanParams, PlanState};
 use crate::replay::Replay;
-use crate::{Config, TdmpcError, parallel};
+use crate::{Config, TdmpcError};
 
 /// The losses and gradient norm of one update, for train.csv.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -118,17 +119,16 @@ impl TdMpc {
         let (horizon, batch_size, action_dim) =
             (self.cfg.horizon as i64, self.cfg.batch_size as i64, self.policy.action_dim());
         // Every weight cast to the update kind once, not once per use (in f32 an alias), as a
-        // leaf whose gradient the shares take.
-        let model = self.model.leaves(kind);
-        let (target, policy) = (self.target.detached(kind), self.policy.detached(kind));
+        // leaf whose gradient the shares take; pi's serve the TD targets and its own loss.
+        let (model, policy) = (self.model.leaves(kind), self.policy.leaves(kind));
+        let target = self.target.detached(kind);
         // The policy noise of the TD targets, drawn here so that it does not depend on threads.
         let target_eps = Tensor::randn([horizon, batch_size, action_dim], (Kind::Float, self.device));
         // SAFETY: model_loss reads the shared copies and the batch, and takes the gradients
         // of its own loss (autograd.grad), so nothing shared is written. Grad mode is per
         // thread: each share turns it on for itself.
         let shares = unsafe {
-            parallel::split_rows(self.device, batch_size, |start, len| {
-                let rows = Rows { start, len, total: batch_size };
+            parallel::split_rows(self.device, batch_size, |rows| {
                 tch::with_grad(|| self.model_loss(&model, &target, &policy, &batch, &target_eps, rows))
             })
         };
@@ -142,7 +142,7 @@ impl TdMpc {
 
         let frozen = self.model.detached(kind);
         let zs = cat(|s| &s.latents, 1);
-        let pi = self.update_pi(&frozen, &zs);
+        let pi = self.update_pi(&frozen, &policy, &zs);
         if self.plan_kind == kind && kind != Kind::Float {
             // The snapshot is exactly what the next planning call would cast: keep it.
             self.planning_copy = Some((frozen, self.policy.detached(self.plan_kind)));
@@ -175,8 +175,8 @@ impl TdMpc {
     ) -> ModelShare {
         let cfg = &self.cfg;
         let (horizon, len) = (cfg.horizon as i64, rows.len);
-        let (obs, action) = (rows.of_dim(&batch.obs, 1), rows.of_dim(&batch.action, 1));
-        let (reward, terminal) = (rows.of_dim(&batch.reward, 1), rows.of_dim(&batch.terminal, 1));
+        let (obs, action) = (rows.of(&batch.obs, 1), rows.of(&batch.action, 1));
+        let (reward, terminal) = (rows.of(&batch.reward, 1), rows.of(&batch.terminal, 1));
         let float = |t: Tensor| t.to_kind(Kind::Float);
         // The targets depend only on the observed sequence, so all H steps are computed in
         // one batch: the latent targets from the target encoder, and the TD targets
@@ -185,7 +185,7 @@ impl TdMpc {
         let (target_zs, td_targets) = tch::no_grad(|| {
             let next_obs = obs.narrow(0, 1, horizon).reshape([horizon * len, -1]);
             let online_next = model.encode(&next_obs);
-            let eps = rows.of_dim(target_eps, 1).reshape([horizon * len, -1]);
+            let eps = rows.of(target_eps, 1).reshape([horizon * len, -1]);
             let next_q = float(target.min_q(&online_next, &policy.act(&online_next, cfg.min_std, &eps)));
             let bootstrap: Tensor = (1.0 - &terminal) * cfg.discount;
             let td: Tensor = &reward + bootstrap * next_q.reshape([horizon, len, 1]);
@@ -213,7 +213,7 @@ impl TdMpc {
             + reward_loss.clamp_max(1e4) * cfg.reward_coef
             + value_loss.clamp_max(1e4) * cfg.value_coef;
         // The batch mean, and the reference's 1/H gradient scale (a hook there; here the loss).
-        let weighted = (total.squeeze_dim(1) * rows.of_dim(&batch.weights, 0)).sum(Kind::Float);
+        let weighted = (total.squeeze_dim(1) * rows.of(&batch.weights, 0)).sum(Kind::Float);
         let loss = weighted / (rows.total * horizon) as f64;
         ModelShare {
             grads: Tensor::run_backward(&[loss], &model.parameters(), false, false),
@@ -227,22 +227,21 @@ impl TdMpc {
 
     /// Policy loss: sum_t rho^t mean(-min Q(z_t, pi(z_t))) over the detached latents `zs`
     /// [H + 1, B, latent]. Q comes from `frozen`, a detached snapshot of the updated model, so
-    /// only pi's optimiser steps (the reference's track_q_grad(False)). Threads share the
-    /// batch as in the model update.
-    fn update_pi(&mut self, frozen: &Told, zs: &Tensor) -> f64 {
+    /// only pi's optimiser steps (the reference's track_q_grad(False)); `policy` is pi as
+    /// leaves ([`Policy::leaves`]). Threads share the batch as in the model update.
+    fn update_pi(&mut self, frozen: &Told, policy: &Policy, zs: &Tensor) -> f64 {
         let cfg = &self.cfg;
         let (steps, batch) = (zs.size()[0], zs.size()[1]);
-        let policy = self.policy.leaves(self.update_kind);
         let eps = Tensor::randn([steps, batch, policy.action_dim()], (Kind::Float, self.device));
         let rho: Vec<f32> = (0..steps).map(|t| cfg.rho.powi(t as i32) as f32).collect();
         let rho = Tensor::from_slice(&rho).to_device(self.device);
         // SAFETY: as in `update`: shared tensors are only read.
         let shares = unsafe {
-            parallel::split_rows(self.device, batch, |start, len| {
-                let rows = Rows { start, len, total: batch };
+            parallel::split_rows(self.device, batch, |rows| {
+                let len = rows.len;
                 tch::with_grad(|| {
-                    let z = rows.of_dim(zs, 1).reshape([steps * len, -1]);
-                    let a = policy.act(&z, cfg.min_std, &rows.of_dim(&eps, 1).reshape([steps * len, -1]));
+                    let z = rows.of(zs, 1).reshape([steps * len, -1]);
+                    let a = policy.act(&z, cfg.min_std, &rows.of(&eps, 1).reshape([steps * len, -1]));
                     let q = frozen.min_q(&z, &a).to_kind(Kind::Float).reshape([steps, len]);
                     let loss = -(q.sum_dim_intlist(1, false, Kind::Float) / batch as f64 * &rho).sum(Kind::Float);
                     (Tensor::run_backward(&[&loss], &policy.parameters(), false, false), loss.double_value(&[]))
@@ -314,21 +313,6 @@ struct Sequences {
     terminal: Tensor,
     weights: Tensor,
     idxs: Tensor,
-}
-
-/// One thread's share of a batch of `total` sequences: rows start..start + len.
-#[derive(Debug, Clone, Copy)]
-struct Rows {
-    start: i64,
-    len: i64,
-    total: i64,
-}
-
-impl Rows {
-    /// These rows of `t`, whose batch dimension is `dim`.
-    fn of_dim(&self, t: &Tensor, dim: i64) -> Tensor {
-        t.narrow(dim, self.start, self.len)
-    }
 }
 
 /// What one share of the model update hands back: the gradients (in the order of
@@ -419,7 +403,7 @@ mod tests {
         let before_model = snapshot(&agent.model_vs);
         let before_pi = snapshot(&agent.pi_vs);
         let zs = Tensor::randn([3, 16, 8], (Kind::Float, Device::Cpu));
-        agent.update_pi(&agent.model.detached(Kind::Float), &zs);
+        agent.update_pi(&agent.model.detached(Kind::Float), &agent.policy.leaves(Kind::Float), &zs);
         let after_model = snapshot(&agent.model_vs);
         assert!(before_model.iter().zip(&after_model).all(|(a, b)| a.1.equal(&b.1)), "model (incl. Q) unchanged");
         let after_pi = snapshot(&agent.pi_vs);

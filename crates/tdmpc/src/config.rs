@@ -132,8 +132,8 @@ impl Default for Config {
             mlp_dim: 512,
             latent_dim: 50,
             // Not the reference's fp32: bf16 products where the hardware has them, which
-            // learned the benchmark tasks as the published fp32 runs did, about twice as fast
-            // (results/tdmpc-100k, results/tdmpc-100k-fp32, results/perf).
+            // learned the benchmark tasks as the published fp32 runs did, 2.7x as fast per
+            // agent step here (results/tdmpc-100k, results/tdmpc-100k-fp32, results/perf).
             precision: Precision::Auto,
             update_precision: Precision::Auto,
         }

@@ -60,8 +60,8 @@ pub unsafe fn in_place(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
     // SAFETY: x fits, and by the contract nothing else touches its memory meanwhile.
     let data = unsafe { bits_mut(&x) };
     match f {
-        Activation::Elu => elu_dispatch(data),
-        Activation::Tanh => tanh_dispatch(data),
+        Activation::Elu => map_in_place::<Elu>(data),
+        Activation::Tanh => map_in_place::<Tanh>(data),
     }
     Ok(x)
 }
@@ -82,53 +82,60 @@ pub fn with_gradient(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
     // read, and the two new tensors are ours alone.
     let (input, out, slope) = unsafe { (bits(&x), bits_mut(&value), bits_mut(&derivative)) };
     match f {
-        Activation::Elu => elu_with_derivative_dispatch(input, out, slope),
-        Activation::Tanh => tanh_with_derivative_dispatch(input, out, slope),
+        Activation::Elu => map_with_derivative::<Elu>(input, out, slope),
+        Activation::Tanh => map_with_derivative::<Tanh>(input, out, slope),
     }
     let mut y = &x * &derivative;
     tch::no_grad(|| y.copy_(&value));
     Ok(y)
 }
 
-/// `$name(args)` runs `$kernel` compiled for AVX-512 or AVX2 (both with FMA) where the CPU
-/// has them (the kernel is inlined into each target-feature function, so each copy is
-/// vectorised for its instruction set), else for the baseline x86-64 the binary targets.
-/// The kernel takes `FMA`: whether `madd` may use a fused multiply-add, which without the
-/// instruction would be a libm call.
+/// `$name::<F>(args)` runs `$kernel` for the activation `F` compiled for AVX-512 or AVX2
+/// (both with FMA) where the CPU has them (the kernel is inlined into each target-feature
+/// function, so each copy is vectorised for its instruction set), else for the baseline
+/// x86-64 the binary targets. The kernel takes `FMA`: whether `madd` may use a fused
+/// multiply-add, which without the instruction would be a libm call.
 macro_rules! multiversioned {
     ($name:ident, $kernel:ident, ($($arg:ident: $t:ty),*)) => {
-        fn $name($($arg: $t),*) {
+        fn $name<F: Pointwise>($($arg: $t),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512bw,fma")]
-                unsafe fn avx512($($arg: $t),*) {
-                    $kernel::<true>($($arg),*)
+                unsafe fn avx512<F: Pointwise>($($arg: $t),*) {
+                    $kernel::<true, F>($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2($($arg: $t),*) {
-                    $kernel::<true>($($arg),*)
+                unsafe fn avx2<F: Pointwise>($($arg: $t),*) {
+                    $kernel::<true, F>($($arg),*)
                 }
                 if is_x86_feature_detected!("avx512f")
                     && is_x86_feature_detected!("avx512bw")
                     && is_x86_feature_detected!("fma")
                 {
                     // SAFETY: the CPU has AVX-512F, AVX-512BW and FMA (checked just above).
-                    return unsafe { avx512($($arg),*) };
+                    return unsafe { avx512::<F>($($arg),*) };
                 }
                 if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
                     // SAFETY: the CPU has AVX2 and FMA (checked just above).
-                    return unsafe { avx2($($arg),*) };
+                    return unsafe { avx2::<F>($($arg),*) };
                 }
             }
-            $kernel::<false>($($arg),*)
+            $kernel::<false, F>($($arg),*)
         }
     };
 }
 
-multiversioned!(elu_dispatch, elu_bf16, (data: &mut [u16]));
-multiversioned!(tanh_dispatch, tanh_bf16, (data: &mut [u16]));
-multiversioned!(elu_with_derivative_dispatch, elu_with_derivative_bf16, (x: &[u16], value: &mut [u16], derivative: &mut [u16]));
-multiversioned!(tanh_with_derivative_dispatch, tanh_with_derivative_bf16, (x: &[u16], value: &mut [u16], derivative: &mut [u16]));
+multiversioned!(map_in_place, map_bf16, (data: &mut [u16]));
+multiversioned!(map_with_derivative, map_with_derivative_bf16, (x: &[u16], value: &mut [u16], derivative: &mut [u16]));
+
+/// An activation as the kernels compute it, per element in f32: (f(x), f'(x)). Where only
+/// f(x) is stored the derivative's arithmetic is dead code, which the compiler drops.
+trait Pointwise {
+    fn with_derivative<const FMA: bool>(x: f32) -> (f32, f32);
+}
+
+struct Elu;
+struct Tanh;
 
 /// a * b + c, fused where the instruction set has it.
 #[inline(always)]
@@ -136,9 +143,9 @@ fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
     if FMA { a.mul_add(b, c) } else { a * b + c }
 }
 
-/// e^x for x <= 0 as (2^n, q) with e^x = 2^n (q + 1): x = n ln 2 + r with |r| <= ln 2 / 2 (Cody-Waite: ln 2 in two parts,
-/// the first exact in few bits, so n * LN2_HI is exact); e^r - 1 = q(r), its degree-5 Taylor
-/// polynomial (relative error < 1e-5, far below bf16's 2^-9). 2^n is put straight into the
+/// e^x for x <= 0 as (2^n, q) with e^x = 2^n (q + 1): x = n ln 2 + r with |r| <= ln 2 / 2
+/// (Cody-Waite: ln 2 in two parts, the first exact in few bits, so n * LN2_HI is exact);
+/// e^r - 1 = q(r), its degree-5 Taylor polynomial (relative error < 1e-5, far below bf16's 2^-9). 2^n is put straight into the
 /// exponent bits. Comparisons are written as selects (one instruction each, where
 /// f32::min/max also handle NaN) and ordered so that a NaN input still comes out NaN.
 #[inline(always)]
@@ -160,23 +167,6 @@ fn exp_parts_non_positive<const FMA: bool>(x: f32) -> (f32, f32) {
     (f32::from_bits(((n_int + 127) << 23) as u32), q)
 }
 
-/// e^x - 1 for x <= 0, as 2^n q + (2^n - 1), which for n = 0 is q itself: small |x| keep
-/// their relative accuracy (no cancellation in e^x - 1).
-#[inline(always)]
-fn expm1_non_positive<const FMA: bool>(x: f32) -> f32 {
-    let (scale, q) = exp_parts_non_positive::<FMA>(x);
-    madd::<FMA>(scale, q, scale - 1.0)
-}
-
-/// ELU(x) = max(x, e^min(x, 0) - 1), since e^x - 1 >= x everywhere. A NaN x fails both
-/// comparisons and comes out as itself.
-#[inline(always)]
-fn elu_one<const FMA: bool>(x: f32) -> f32 {
-    let negative = if x < 0.0 { x } else { 0.0 };
-    let y = expm1_non_positive::<FMA>(negative);
-    if y > x { y } else { x }
-}
-
 /// bf16 is the upper half of an f32.
 #[inline(always)]
 fn from_bf16(b: u16) -> f32 {
@@ -192,53 +182,46 @@ fn to_bf16(x: f32) -> u16 {
     if x.is_nan() { (bits >> 16) as u16 | 0x0040 } else { rounded }
 }
 
-/// ELU and its derivative: 1 for x > 0, else e^x (kept apart from ELU(x) + 1, which is 0
-/// once e^x falls below f32's resolution at 1).
-#[inline(always)]
-fn elu_with_derivative<const FMA: bool>(x: f32) -> (f32, f32) {
-    let (scale, q) = exp_parts_non_positive::<FMA>(if x < 0.0 { x } else { 0.0 });
-    let expm1 = madd::<FMA>(scale, q, scale - 1.0);
-    let derivative = if x > 0.0 { 1.0 } else { madd::<FMA>(scale, q, scale) };
-    (if expm1 > x { expm1 } else { x }, derivative)
+impl Pointwise for Elu {
+    /// ELU(x) = max(x, e^min(x, 0) - 1), since e^x - 1 >= x everywhere; e^x - 1 as
+    /// 2^n q + (2^n - 1), which for n = 0 is q itself, so small |x| keep their relative
+    /// accuracy (no cancellation). ELU'(x) = 1 for x > 0, else e^x (kept apart from
+    /// ELU(x) + 1, which is 0 once e^x falls below f32's resolution at 1). A NaN x fails
+    /// both comparisons and comes out as itself.
+    #[inline(always)]
+    fn with_derivative<const FMA: bool>(x: f32) -> (f32, f32) {
+        let (scale, q) = exp_parts_non_positive::<FMA>(if x < 0.0 { x } else { 0.0 });
+        let expm1 = madd::<FMA>(scale, q, scale - 1.0);
+        let derivative = if x > 0.0 { 1.0 } else { madd::<FMA>(scale, q, scale) };
+        (if expm1 > x { expm1 } else { x }, derivative)
+    }
 }
 
-/// tanh and its derivative from e = e^-2|x|: tanh |x| = (1 - e) / (1 + e) = -(e - 1) / (2 + (e - 1)), with e - 1 from the expm1 form so
-/// that small |x| keep their accuracy, and tanh' = 1 - tanh^2 = 4e / (1 + e)^2, from e itself
-/// so that it keeps its relative accuracy as it vanishes. A NaN x comes out NaN.
-#[inline(always)]
-fn tanh_with_derivative<const FMA: bool>(x: f32) -> (f32, f32) {
-    let (scale, q) = exp_parts_non_positive::<FMA>(-2.0 * x.abs());
-    let (em1, e) = (madd::<FMA>(scale, q, scale - 1.0), madd::<FMA>(scale, q, scale));
-    let one_plus_e = 2.0 + em1;
-    ((-em1 / one_plus_e).copysign(x), 4.0 * e / (one_plus_e * one_plus_e))
+impl Pointwise for Tanh {
+    /// From e = e^-2|x|: tanh |x| = (1 - e) / (1 + e) = -(e - 1) / (2 + (e - 1)), with e - 1
+    /// from the expm1 form so that small |x| keep their accuracy, and tanh' = 1 - tanh^2 =
+    /// 4e / (1 + e)^2, from e itself so that it keeps its relative accuracy as it vanishes.
+    /// A NaN x comes out NaN.
+    #[inline(always)]
+    fn with_derivative<const FMA: bool>(x: f32) -> (f32, f32) {
+        let (scale, q) = exp_parts_non_positive::<FMA>(-2.0 * x.abs());
+        let (em1, e) = (madd::<FMA>(scale, q, scale - 1.0), madd::<FMA>(scale, q, scale));
+        let one_plus_e = 2.0 + em1;
+        ((-em1 / one_plus_e).copysign(x), 4.0 * e / (one_plus_e * one_plus_e))
+    }
 }
 
 #[inline(always)]
-fn elu_bf16<const FMA: bool>(data: &mut [u16]) {
+fn map_bf16<const FMA: bool, F: Pointwise>(data: &mut [u16]) {
     for b in data {
-        *b = to_bf16(elu_one::<FMA>(from_bf16(*b)));
+        *b = to_bf16(F::with_derivative::<FMA>(from_bf16(*b)).0);
     }
 }
 
 #[inline(always)]
-fn tanh_bf16<const FMA: bool>(data: &mut [u16]) {
-    for b in data {
-        *b = to_bf16(tanh_with_derivative::<FMA>(from_bf16(*b)).0);
-    }
-}
-
-#[inline(always)]
-fn elu_with_derivative_bf16<const FMA: bool>(x: &[u16], value: &mut [u16], derivative: &mut [u16]) {
+fn map_with_derivative_bf16<const FMA: bool, F: Pointwise>(x: &[u16], value: &mut [u16], derivative: &mut [u16]) {
     for ((x, y), d) in x.iter().zip(value).zip(derivative) {
-        let (v, slope) = elu_with_derivative::<FMA>(from_bf16(*x));
-        (*y, *d) = (to_bf16(v), to_bf16(slope));
-    }
-}
-
-#[inline(always)]
-fn tanh_with_derivative_bf16<const FMA: bool>(x: &[u16], value: &mut [u16], derivative: &mut [u16]) {
-    for ((x, y), d) in x.iter().zip(value).zip(derivative) {
-        let (v, slope) = tanh_with_derivative::<FMA>(from_bf16(*x));
+        let (v, slope) = F::with_derivative::<FMA>(from_bf16(*x));
         (*y, *d) = (to_bf16(v), to_bf16(slope));
     }
 }
@@ -259,7 +242,8 @@ mod tests {
         let tiny = (0..=300).map(|i| -(10f32).powf(-(i as f32) / 10.0));
         for x in linear.chain(tiny) {
             let want = (x as f64).exp_m1();
-            for got in [expm1_non_positive::<true>(x), expm1_non_positive::<false>(x)] {
+            // For x <= 0, ELU(x) is e^x - 1.
+            for got in [Elu::with_derivative::<true>(x).0, Elu::with_derivative::<false>(x).0] {
                 let rel = ((got as f64 - want) / want.abs().max(f64::MIN_POSITIVE)).abs();
                 assert!(rel < 1e-5 || got as f64 == want, "x = {x}: {got} against {want}");
             }
@@ -269,12 +253,12 @@ mod tests {
     #[test]
     fn nan_stays_nan_and_infinities_saturate() {
         for fma in [true, false] {
-            let elu = |x: f32| if fma { elu_one::<true>(x) } else { elu_one::<false>(x) };
+            let elu = |x: f32| if fma { Elu::with_derivative::<true>(x).0 } else { Elu::with_derivative::<false>(x).0 };
             assert!(elu(f32::NAN).is_nan(), "a NaN must reach the run's NaN check");
             assert_eq!(elu(f32::INFINITY), f32::INFINITY);
             assert_eq!(elu(f32::NEG_INFINITY), -1.0);
             assert_eq!(elu(-0.0), 0.0);
-            let tanh = |x: f32| if fma { tanh_with_derivative::<true>(x) } else { tanh_with_derivative::<false>(x) };
+            let tanh = |x: f32| if fma { Tanh::with_derivative::<true>(x) } else { Tanh::with_derivative::<false>(x) };
             assert!(tanh(f32::NAN).0.is_nan(), "a NaN must reach the run's NaN check");
             assert_eq!(tanh(f32::INFINITY).0, 1.0);
             assert_eq!(tanh(f32::NEG_INFINITY).0, -1.0);

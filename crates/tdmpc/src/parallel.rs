@@ -12,7 +12,7 @@ use std::ffi::c_void;
 use std::panic::{self, AssertUnwindSafe};
 use std::sync::Mutex;
 
-use tch::Device;
+use tch::{Device, Tensor};
 
 // libgomp, which libtorch links (torch-sys links it into every binary that uses tch). This
 // must be the OpenMP runtime libtorch itself runs on, or libtorch would not see our region
@@ -29,9 +29,24 @@ unsafe extern "C" {
 /// Fewer rows than this per thread are not worth a parallel region.
 const MIN_ROWS_PER_THREAD: i64 = 64;
 
+/// One share of `total` rows: rows start..start + len.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Rows {
+    pub start: i64,
+    pub len: i64,
+    pub total: i64,
+}
+
+impl Rows {
+    /// These rows of `t`, whose row dimension is `dim` (a view).
+    pub fn of(&self, t: &Tensor, dim: i64) -> Tensor {
+        t.narrow(dim, self.start, self.len)
+    }
+}
+
 /// The job one parallel region shares: chunk c covers rows `bounds[c]..bounds[c + 1]`.
 struct Job<'a, T> {
-    work: &'a dyn Fn(i64, i64) -> T,
+    work: &'a dyn Fn(Rows) -> T,
     bounds: Vec<i64>,
     results: Mutex<Vec<Option<std::thread::Result<T>>>>,
 }
@@ -45,27 +60,27 @@ unsafe extern "C" fn run_chunks<T>(data: *mut c_void) {
     // SAFETY: plain queries of the OpenMP runtime from inside its parallel region.
     let (member, team) = unsafe { (omp_get_thread_num() as usize, omp_get_num_threads() as usize) };
     for c in (member..job.bounds.len() - 1).step_by(team.max(1)) {
-        let (start, end) = (job.bounds[c], job.bounds[c + 1]);
-        let result = panic::catch_unwind(AssertUnwindSafe(|| (job.work)(start, end - start)));
+        let (start, end, total) = (job.bounds[c], job.bounds[c + 1], job.bounds[job.bounds.len() - 1]);
+        let result = panic::catch_unwind(AssertUnwindSafe(|| (job.work)(Rows { start, len: end - start, total })));
         job.results.lock().unwrap_or_else(|poisoned| poisoned.into_inner())[c] = Some(result);
     }
 }
 
-/// `work(start, len)` for contiguous chunks of rows 0..rows, one chunk per libtorch thread
+/// `work(share)` for contiguous shares of rows 0..rows, one per libtorch thread
 /// (fewer where a chunk would have under 64 rows), computed on those threads at once; the
-/// results in row order. One thread, too few rows to
-/// share, or work on another device than the CPU (whose operations are queued for that
-/// device anyway) is one call `work(0, rows)` on this thread.
+/// results in row order. One thread, too few rows to share, or work on another device than
+/// the CPU (whose operations are queued for that device anyway) is one call on this thread
+/// with all the rows.
 ///
 /// # Safety
 /// `work` runs on several threads at the same time. It may read tensors it shares with the
 /// caller (libtorch reads are thread-safe: reference counts are atomic) and create new ones,
 /// but must not write to anything shared or rely on thread-local state such as grad mode
 /// (every team member but this thread has libtorch's defaults).
-pub unsafe fn split_rows<T: Send>(device: Device, rows: i64, work: impl Fn(i64, i64) -> T) -> Vec<T> {
+pub unsafe fn split_rows<T: Send>(device: Device, rows: i64, work: impl Fn(Rows) -> T) -> Vec<T> {
     let threads = i64::from(tch::get_num_threads()).min(rows / MIN_ROWS_PER_THREAD);
     if threads <= 1 || device != Device::Cpu {
-        return vec![work(0, rows)];
+        return vec![work(Rows { start: 0, len: rows, total: rows })];
     }
     let bounds: Vec<i64> = (0..=threads).map(|c| c * rows / threads).collect();
     let job = Job { work: &work, results: Mutex::new((0..threads).map(|_| None).collect()), bounds };
@@ -80,7 +95,7 @@ pub unsafe fn split_rows<T: Send>(device: Device, rows: i64, work: impl Fn(i64, 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::{Kind, Tensor};
+    use tch::Kind;
 
     #[test]
     fn chunks_cover_the_rows_in_order_and_match_one_call() {
@@ -88,13 +103,13 @@ mod tests {
         let x = Tensor::randn([1000, 64], (Kind::Float, Device::Cpu));
         let w = Tensor::randn([64, 32], (Kind::Float, Device::Cpu));
         // SAFETY: the work reads x and w and makes new tensors.
-        let parts = unsafe { split_rows(Device::Cpu, 1000, |start, len| x.narrow(0, start, len).matmul(&w).tanh()) };
+        let parts = unsafe { split_rows(Device::Cpu, 1000, |rows| rows.of(&x, 0).matmul(&w).tanh()) };
         assert_eq!(parts.len(), 2, "one chunk per thread");
         let whole = x.matmul(&w).tanh();
         assert!(Tensor::cat(&parts, 0).allclose(&whole, 1e-5, 1e-6, false));
         // SAFETY: as above.
-        let few = unsafe { split_rows(Device::Cpu, 100, |start, len| (start, len)) };
-        assert_eq!(few, vec![(0, 100)], "too few rows to share");
+        let few = unsafe { split_rows(Device::Cpu, 100, |rows| rows) };
+        assert_eq!(few, vec![Rows { start: 0, len: 100, total: 100 }], "too few rows to share");
     }
 
     #[test]
@@ -102,7 +117,7 @@ mod tests {
         tch::set_num_threads(2);
         // SAFETY: the work touches nothing shared.
         let caught = panic::catch_unwind(|| unsafe {
-            split_rows(Device::Cpu, 512, |start, _| assert!(start == 0, "chunk at {start}"))
+            split_rows(Device::Cpu, 512, |rows| assert!(rows.start == 0, "chunk at {}", rows.start))
         });
         assert!(caught.is_err());
     }

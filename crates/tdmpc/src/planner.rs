@@ -196,10 +196,9 @@ pub fn plan(model: &impl WorldModel, cfg: &Config, z0: &Tensor, states: &mut [Pl
         // SAFETY: estimate_value only reads the model (Sync) and these inputs; grad mode is
         // set per thread, so each share sets its own.
         let values = unsafe {
-            parallel::split_rows(device, envs * total, |start, len| {
-                let rows = |t: &Tensor, dim| t.narrow(dim, start, len);
+            parallel::split_rows(device, envs * total, |rows| {
                 tch::no_grad(|| {
-                    estimate_value(model, cfg.discount, &rows(&z, 0), &rows(&flat_actions, 1), &rows(&eps, 0))
+                    estimate_value(model, cfg.discount, &rows.of(&z, 0), &rows.of(&flat_actions, 1), &rows.of(&eps, 0))
                 })
             })
         };
