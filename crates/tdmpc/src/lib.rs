@@ -21,10 +21,8 @@ pub use replay::{Batch, Episode, Replay};
 /// Every allocation of the process goes to mimalloc, libtorch's included (the `override`
 /// build replaces C's malloc and free). libtorch allocates every intermediate tensor afresh:
 /// planning and updates free and reallocate the same few megabytes hundreds of times per
-/// agent step, and with glibc's malloc that cost 7% of the samples of a 2-thread update
-/// (consolidating free chunks in each thread's arena) plus 3% in page faults on memory
-/// handed back to the kernel and taken again. With mimalloc, measured on cartpole-swingup
-/// dimensions at 2 threads: update 81.7 -> 69.5 ms, plan 39.5 -> 35.9 ms (results/perf).
+/// agent step, and glibc's per-thread arenas made that about 10% slower at 2 threads than
+/// mimalloc (criterion A/B in results/perf/README.md).
 /// The executable exports the whole malloc family (malloc, calloc, realloc, free,
 /// posix_memalign, aligned_alloc, memalign, valloc, pvalloc, malloc_usable_size, reallocarray;
 /// `nm -D --defined-only`), so extensions Python loads at run time allocate from it too.
