@@ -87,6 +87,8 @@ enum Command {
         /// Where TD-MPC's networks run: cpu, cuda or cuda:N.
         #[arg(long, default_value = "cpu")]
         device: String,
+        #[command(flatten)]
+        video: VideoArgs,
     },
     /// Run every cell (task x algo x seed) of a suite file, each in its own process; finished
     /// cells are skipped and partial ones resumed, so rerunning the same command continues.
@@ -169,6 +171,27 @@ enum Command {
     },
 }
 
+/// Evaluation videos (`train --video`).
+#[derive(clap::Args, Debug)]
+struct VideoArgs {
+    /// Record the first episode of each evaluation to DIR/videos/<env_step>.mp4 (a frame after
+    /// the reset and after each agent step); results are the same with or without it.
+    #[arg(long)]
+    video: bool,
+    /// Frame size, WIDTHxHEIGHT (default: the TD-MPC reference's 384x384).
+    #[arg(long, value_name = "WxH", requires = "video")]
+    video_size: Option<String>,
+    /// Frames per second of the mp4 (default: the TD-MPC reference's 15).
+    #[arg(long, requires = "video")]
+    video_fps: Option<u32>,
+}
+
+impl VideoArgs {
+    fn spec(&self) -> Result<Option<gym::VideoSpec>> {
+        Ok(if self.video { Some(gym::VideoSpec::new(self.video_size.as_deref(), self.video_fps)?) } else { None })
+    }
+}
+
 /// A count that must be at least 1: zero threads, jobs, episodes or repetitions is refused
 /// rather than quietly read as one.
 fn positive<T: TryFrom<u64> + Clone + Send + Sync + 'static>() -> clap::builder::RangedU64ValueParser<T> {
@@ -229,6 +252,7 @@ fn run(cli: Cli) -> Result<()> {
             threads,
             suite,
             device,
+            video,
         } => {
             let task: TaskId = task.parse()?;
             let algo = suite::Algo::parse(&algo)?;
@@ -240,6 +264,7 @@ fn run(cli: Cli) -> Result<()> {
             args.overrides = set;
             args.suite = suite;
             args.device = suite::args::parse_device(&device)?;
+            args.video = video.spec()?;
             if let Some(threads) = threads {
                 args.threads = threads;
             }

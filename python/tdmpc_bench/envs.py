@@ -14,7 +14,11 @@ Whatever the family, `make` returns a gymnasium.Env with the same conventions:
   - time limits end episodes with truncated=True, true terminal states with terminated=True;
   - reset(seed=s) determines the episode completely (dm_control and Meta-World ignore
     Gymnasium's seed argument on their own; the wrappers here reseed them);
-  - info["success"] exists (as a bool) where the task defines success.
+  - info["success"] exists (as a bool) where the task defines success;
+  - made with render_size=(width, height), the Bridge renders the current state as a
+    height x width x 3 uint8 image (for videos): dm_control's physics.render (camera 2 for
+    quadruped, else 0, as the TD-MPC reference's pixels), Meta-World's corner2 camera (upright), and
+    Gymnasium's own rgb_array rendering, resized where the env has a fixed size.
 Action repeat is not applied here: the Rust side owns it (crates/gym/src/action_repeat.rs).
 """
 
@@ -52,6 +56,7 @@ class DMControl(gym.Env):
         suite = _dm_control_suite()
 
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
+        self._camera = 2 if domain == "quadruped" else 0
         spec = self._env.action_spec()
         self._act_low = spec.minimum.astype(np.float64)
         self._act_high = spec.maximum.astype(np.float64)
@@ -81,6 +86,9 @@ class DMControl(gym.Env):
         terminated = bool(ts.last() and ts.discount == 0.0)
         truncated = bool(ts.last() and not terminated)
         return self._flatten(ts.observation), float(ts.reward or 0.0), terminated, truncated, {}
+
+    def render_frame(self, width, height):
+        return self._env.physics.render(height, width, camera_id=self._camera)
 
 
 # The Meta-World protocol of the published results (TD-MPC2 repository, tdmpc2/envs/metaworld.py
@@ -122,6 +130,15 @@ class MetaWorldTask(gym.Env):
         obs, reward, _, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
         # Meta-World never terminates: a reached goal is not a terminal state.
         return _as_obs(obs), float(reward), False, bool(truncated), _success(info)
+
+    def render_frame(self, width, height):
+        import mujoco
+
+        if getattr(self, "_renderer", None) is None or (self._renderer.width, self._renderer.height) != (width, height):
+            self._renderer = mujoco.Renderer(self.env.model, height, width)
+        self._renderer.update_scene(self.env.data, camera="corner2")
+        # Meta-World's cameras were set for mujoco-py, whose images came out upside down.
+        return self._renderer.render()[::-1]
 
 
 def _success(info):
@@ -221,14 +238,15 @@ def task_ids(family):
     return sorted(CATALOGUES[family]())
 
 
-def make(task_id, seed=0):
-    """Make the environment named by task_id (see the module doc), seeded with seed."""
+def make(task_id, seed=0, render_size=None):
+    """Make the environment named by task_id (see the module doc), seeded with seed; with
+    render_size=(width, height), able to render frames of that size (see the module doc)."""
     family, _, name = task_id.partition(":")
     catalogue = CATALOGUES.get(family)
     if catalogue is None or not name:
         raise ValueError(f"task id {task_id!r} must look like gym:<id>, dmc:<domain>-<task> or mw:<task>-v3")
     if family == "gym":
-        return _gymnasium(_registered(name), task_id)
+        return _gymnasium(_registered(name), task_id, render_size)
     entries = catalogue()
     if task_id not in entries:
         raise KeyError(f"unknown task id {task_id!r}")
@@ -238,11 +256,11 @@ def make(task_id, seed=0):
     return gym.wrappers.TimeLimit(MetaWorldTask(entries[task_id], seed), MW_EPISODE_STEPS)
 
 
-def _gymnasium(env_id, task_id):
+def _gymnasium(env_id, task_id, render_size=None):
     """A Gymnasium env with flat float32 observations and actions in [-1, 1]."""
     if env_id not in gym.envs.registry:
         raise KeyError(f"unknown task id {task_id!r}")
-    env = gym.make(env_id)
+    env = gym.make(env_id) if render_size is None else _rendering(env_id, task_id, render_size)
     if not _flattenable(env.observation_space):
         raise UserError(
             f"{task_id}: its observation space {env.observation_space} is not supported: observations must be a Box "
@@ -258,6 +276,26 @@ def _gymnasium(env_id, task_id):
         if not (np.all(space.low == -1.0) and np.all(space.high == 1.0)):
             env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
     return env
+
+
+def _rendering(env_id, task_id, size):
+    """gym.make with rgb_array rendering, at `size` where the env takes a size (MuJoCo's do)."""
+    try:
+        env = gym.make(env_id, render_mode="rgb_array", width=size[0], height=size[1])
+    except TypeError:
+        env = gym.make(env_id, render_mode="rgb_array")
+    if "rgb_array" not in env.metadata.get("render_modes", []):
+        raise UserError(f"{task_id} cannot render: it offers no rgb_array render mode")
+    return env
+
+
+def _resized(frame, width, height):
+    frame = np.asarray(frame, dtype=np.uint8)
+    if frame.shape[:2] != (height, width):
+        from PIL import Image
+
+        frame = np.asarray(Image.fromarray(frame[..., :3]).resize((width, height), Image.BILINEAR))
+    return np.ascontiguousarray(frame[..., :3])
 
 
 def protocol(task_id):
@@ -290,11 +328,20 @@ class Bridge:
 
     reset -> (obs float32[obs_dim], success or None)
     step  -> (obs, reward, terminated, truncated, success or None)
+    render -> uint8[height * width * 3] (made with render_size only)
     """
 
-    def __init__(self, task_id, seed):
-        self.env = make(task_id, seed=seed)
+    def __init__(self, task_id, seed, render_size=None):
+        self.env = make(task_id, seed=seed, render_size=render_size)
         self.env.action_space.seed(seed)
+        self._render_size = render_size
+        if render_size is not None:
+            # Render once now, so that an env that cannot is refused at its making.
+            try:
+                self.env.reset(seed=seed)
+                self.render()
+            except Exception as e:  # noqa: BLE001 - whatever stops rendering, the user needs its message
+                raise UserError(f"{task_id} cannot render: {type(e).__name__}: {e}") from None
 
     def spaces(self):
         return _describe(self.env.observation_space), _describe(self.env.action_space)
@@ -309,6 +356,14 @@ class Bridge:
             action = int(action[0])
         obs, reward, terminated, truncated, info = self.env.step(action)
         return _as_obs(obs), float(reward), bool(terminated), bool(truncated), _flag(info)
+
+    def render(self):
+        width, height = self._render_size
+        own = getattr(self.env.unwrapped, "render_frame", None)
+        frame = own(width, height) if own is not None else self.env.render()
+        if frame is None:
+            raise UserError(f"{self.env} rendered nothing")
+        return _resized(frame, width, height).reshape(-1)
 
 
 def _flag(info):

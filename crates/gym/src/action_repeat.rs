@@ -1,4 +1,4 @@
-use crate::{Env, GymError, Info, Result, Space, Step};
+use crate::{Env, Frame, GymError, Info, Result, Space, Step};
 
 /// Repeat each action `repeat` times, summing the rewards; stop early when the episode ends.
 #[derive(Debug)]
@@ -48,5 +48,9 @@ impl<E: Env> Env for ActionRepeat<E> {
             step.reward += reward;
         }
         Ok(step)
+    }
+
+    fn render(&mut self) -> Result<Frame> {
+        self.env.render()
     }
 }

@@ -1,4 +1,4 @@
-use crate::{GymError, Result, Space};
+use crate::{Frame, GymError, Result, Space};
 
 /// What Gymnasium's `info` dict carries that the suite reads.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -35,6 +35,10 @@ pub trait Env {
     /// Start an episode. The same seed gives the same episode.
     fn reset(&mut self, seed: u64) -> Result<(Vec<f32>, Info)>;
     fn step(&mut self, action: &[f32]) -> Result<Step>;
+    /// The current state as an image, for videos; envs made without rendering refuse.
+    fn render(&mut self) -> Result<Frame> {
+        Err(GymError::CannotRender { task: self.id().to_string(), why: "it was made without rendering".into() })
+    }
 }
 
 impl<E: Env + ?Sized> Env for Box<E> {
@@ -52,6 +56,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn step(&mut self, action: &[f32]) -> Result<Step> {
         (**self).step(action)
+    }
+    fn render(&mut self) -> Result<Frame> {
+        (**self).render()
     }
 }
 

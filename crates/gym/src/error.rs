@@ -38,6 +38,12 @@ pub enum GymError {
     #[error("{task}: unsupported space: {why}")]
     UnsupportedSpace { task: String, why: String },
 
+    #[error("{task} cannot render: {why}")]
+    CannotRender { task: String, why: String },
+
+    #[error("{what}: {e}")]
+    Io { what: String, e: std::io::Error },
+
     #[error("{0}")]
     InvalidArgument(String),
 }

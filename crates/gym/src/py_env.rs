@@ -3,7 +3,7 @@ use pyo3::prelude::*;
 
 use crate::env::{check_action, check_finite};
 use crate::python::{self, to_error};
-use crate::{Env, GymError, Info, Result, Space, Step, TaskId};
+use crate::{Env, Frame, GymError, Info, Result, Space, Step, TaskId};
 
 /// An environment made by python/tdmpc_bench/envs.py, driven through pyo3.
 #[derive(Debug)]
@@ -15,18 +15,30 @@ pub struct PyEnv {
     /// Steps since the last reset, for error messages; None before the first reset and after
     /// the episode ended.
     step: Option<u64>,
+    /// The frame size, where the env was made for rendering.
+    render: Option<(u32, u32)>,
 }
 
 impl PyEnv {
     /// Make `task` (validated first, so an unknown id fails before anything runs).
     pub fn make(task: &TaskId, seed: u64) -> Result<Self> {
+        Self::make_with(task, seed, None)
+    }
+
+    /// Make `task` able to render `width` x `height` frames; an env that cannot render (no
+    /// offscreen rendering, a missing dependency) is refused here, with the reason.
+    pub fn make_rendering(task: &TaskId, seed: u64, width: u32, height: u32) -> Result<Self> {
+        Self::make_with(task, seed, Some((width, height)))
+    }
+
+    fn make_with(task: &TaskId, seed: u64, render: Option<(u32, u32)>) -> Result<Self> {
         task.validate()?;
         let id = task.to_string();
         Python::attach(|py| {
             let context = format!("making {id}");
             let bridge = python::module(py, "tdmpc_bench.envs")?
                 .getattr("Bridge")
-                .and_then(|cls| cls.call1((id.as_str(), seed)))
+                .and_then(|cls| cls.call1((id.as_str(), seed, render)))
                 .map_err(|e| to_error(py, e, &context))?;
             type Described = (String, Vec<usize>, Vec<f64>, Vec<f64>);
             let (obs, act): (Described, Described) =
@@ -38,7 +50,14 @@ impl PyEnv {
                     why: format!("observations must be flat boxes, got {observation_space}"),
                 });
             }
-            Ok(PyEnv { action_space: to_space(&id, act)?, observation_space, bridge: bridge.unbind(), id, step: None })
+            Ok(PyEnv {
+                action_space: to_space(&id, act)?,
+                observation_space,
+                bridge: bridge.unbind(),
+                id,
+                step: None,
+                render,
+            })
         })
     }
 }
@@ -98,5 +117,17 @@ impl Env for PyEnv {
         check_finite(&self.id, step, &obs, reward)?;
         self.step = (!(terminated || truncated)).then_some(step);
         Ok(Step { obs, reward, terminated, truncated, info: Info { success } })
+    }
+
+    fn render(&mut self) -> Result<Frame> {
+        let Some((width, height)) = self.render else {
+            return Err(GymError::CannotRender { task: self.id.clone(), why: "it was made without rendering".into() });
+        };
+        let rgb = Python::attach(|py| {
+            let frame = self.bridge.bind(py).call_method0("render")?;
+            PyBuffer::<u8>::get(&frame)?.to_vec(py)
+        })
+        .map_err(|e| Python::attach(|py| to_error(py, e, &format!("{}: render", self.id))))?;
+        Ok(Frame { width, height, rgb })
     }
 }

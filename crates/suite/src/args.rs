@@ -51,6 +51,9 @@ pub struct TrainArgs {
     /// Where TD-MPC's networks live (SAC runs SB3 on the CPU).
     pub device: tch::Device,
     pub out: PathBuf,
+    /// Record the first episode of each evaluation (DIR/videos/<env_step>.mp4); no result
+    /// depends on it.
+    pub video: Option<gym::VideoSpec>,
 }
 
 impl TrainArgs {
@@ -68,6 +71,7 @@ impl TrainArgs {
             threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
             device: tch::Device::Cpu,
             out,
+            video: None,
         }
     }
 

@@ -2,6 +2,7 @@
 //! evaluate, checkpoint and reseed every `eval_every` env steps, training in between, until
 //! the budget; then finish the run directory.
 
+use gym::VideoSpec;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
 
@@ -37,7 +38,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     manifest.started_unix_s = Some(run::unix_seconds());
     manifest.write(&args.out)?;
 
-    let mut eval_envs = eval_envs(args, algo.action_repeat())?;
+    let (mut eval_envs, video) = eval_envs(args, algo.action_repeat())?;
     let bar = progress_bar(args, progress.agent_step * repeat);
     let final_return = loop {
         let env_step = progress.agent_step * repeat;
@@ -49,8 +50,15 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
                 wall_s: run.wall_s(),
             };
             let mut actor = algo.actor(progress.agent_step);
-            let mean =
-                protocol::evaluate(actor.as_mut(), &mut eval_envs, args.seed, args.eval_episodes, &point, &mut run)?;
+            let mean = protocol::evaluate(
+                actor.as_mut(),
+                &mut eval_envs,
+                args.seed,
+                args.eval_episodes,
+                &point,
+                &mut run,
+                video,
+            )?;
             drop(actor);
             progress.evals_done = env_step / args.eval_every + 1;
             report_evaluation(&bar, args, env_step, mean);
@@ -129,11 +137,28 @@ fn report_evaluation(bar: &ProgressBar, args: &TrainArgs, env_step: u64, mean: f
 }
 
 /// The evaluation envs: min(eval_envs, eval_episodes) of them, reset to each episode's seed.
-fn eval_envs(args: &TrainArgs, action_repeat: usize) -> Result<Vec<gym::ActionRepeat<gym::PyEnv>>> {
-    (0..args.eval_envs.clamp(1, args.eval_episodes.max(1)))
-        .map(|_| Ok(gym::make(&args.task, args.seed, Some(action_repeat))?))
-        .collect()
+/// With `--video`, the first renders, and the videos are on; an env that cannot render
+/// turns them off with a message, and the run goes on without them.
+fn eval_envs(args: &TrainArgs, action_repeat: usize) -> Result<(Vec<EvalEnv>, Option<VideoSpec>)> {
+    let count = args.eval_envs.clamp(1, args.eval_episodes.max(1));
+    let mut envs = Vec::with_capacity(count);
+    let mut video = args.video;
+    if let Some(spec) = video {
+        match gym::make_rendering(&args.task, args.seed, Some(action_repeat), (spec.width, spec.height)) {
+            Ok(env) => envs.push(env),
+            Err(e) => {
+                eprintln!("warning: no evaluation videos for this run: {e}");
+                video = None;
+            }
+        }
+    }
+    while envs.len() < count {
+        envs.push(gym::make(&args.task, args.seed, Some(action_repeat))?);
+    }
+    Ok((envs, video))
 }
+
+type EvalEnv = gym::ActionRepeat<gym::PyEnv>;
 
 fn progress_bar(args: &TrainArgs, position: u64) -> ProgressBar {
     if !std::io::stderr().is_terminal() {

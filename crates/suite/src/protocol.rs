@@ -1,7 +1,7 @@
 //! The evaluation protocol and seeding that every algorithm shares, so that TD-MPC and SAC
 //! cells see the same episodes.
 
-use gym::Env;
+use gym::{Env, VideoSpec, VideoWriter};
 
 use crate::run::{EvalRow, RunDir, SCHEMA_VERSION};
 use crate::{Result, SuiteError};
@@ -60,6 +60,10 @@ struct Outcome {
 /// `envs.len()` (one env each, one batched `act` per step); one eval.csv row each, in
 /// episode order. Returns the mean return. Success is the task's flag at the last step of
 /// the episode, as the published Meta-World results count it.
+///
+/// With `video`, the first episode is recorded to the run's videos/<env_step>.mp4 as the
+/// TD-MPC reference records it (a frame after the reset and after each agent step); its
+/// env, `envs[0]`, must render. Rendering changes no result.
 pub fn evaluate(
     actor: &mut dyn Actor,
     envs: &mut [impl Env],
@@ -67,9 +71,14 @@ pub fn evaluate(
     episodes: usize,
     point: &EvalPoint,
     run: &mut RunDir,
+    video: Option<VideoSpec>,
 ) -> Result<f64> {
     let mut outcomes = vec![Outcome::default(); episodes];
     let width = envs.len().max(1);
+    let mut recording = match video {
+        Some(spec) => Some(VideoWriter::create(&run.video_path(point.agent_step * point.repeat), spec)?),
+        None => None,
+    };
     for first in (0..episodes).step_by(width) {
         let batch = &mut envs[..width.min(episodes - first)];
         let seeds: Vec<u64> = (first..first + batch.len()).map(|k| eval_episode_seed(seed, point.index, k)).collect();
@@ -77,6 +86,7 @@ pub fn evaluate(
         for (env, &s) in batch.iter_mut().zip(&seeds) {
             obs.push(env.reset(s)?.0);
         }
+        record(&mut recording, &mut batch[0])?;
         actor.start_episodes(&seeds);
         let mut active: Vec<usize> = (0..batch.len()).collect();
         while !active.is_empty() {
@@ -85,6 +95,9 @@ pub fn evaluate(
             let mut still = Vec::with_capacity(active.len());
             for (&i, action) in active.iter().zip(&actions) {
                 let step = batch[i].step(action)?;
+                if i == 0 {
+                    record(&mut recording, &mut batch[0])?;
+                }
                 let outcome = &mut outcomes[first + i];
                 outcome.ret += step.reward;
                 outcome.length += 1;
@@ -99,6 +112,9 @@ pub fn evaluate(
                 obs[i] = step.obs;
             }
             active = still;
+        }
+        if let Some(writer) = recording.take() {
+            writer.finish()?;
         }
     }
     let key = run.key().clone();
@@ -123,6 +139,14 @@ pub fn evaluate(
         return Err(SuiteError::NonFinite { what: format!("mean return ({mean}) at evaluation {}", point.index) });
     }
     Ok(mean)
+}
+
+/// A frame of `env` into the video, while one is being recorded.
+fn record(recording: &mut Option<VideoWriter>, env: &mut impl Env) -> Result<()> {
+    if let Some(writer) = recording {
+        writer.push(&env.render()?)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -181,7 +205,7 @@ mod tests {
         let mut envs: Vec<Flagged> =
             (0..2).map(|_| Flagged { walk: LineWalk::new(0.0, 100.0, 6), odd: false, steps: 0 }).collect();
         let point = EvalPoint { index: 1, agent_step: 10, repeat: 2, wall_s: 0.0 };
-        evaluate(&mut Still, &mut envs, 4, 2, &point, &mut run).unwrap();
+        evaluate(&mut Still, &mut envs, 4, 2, &point, &mut run, None).unwrap();
         let rows: Vec<EvalRow> = crate::run::read(&dir.join(crate::run::EVAL_CSV)).unwrap();
         let by_parity: Vec<(bool, Option<bool>)> =
             rows.iter().map(|r| (eval_episode_seed(4, 1, r.episode) % 2 == 1, r.success)).collect();

@@ -304,7 +304,7 @@ mod tests {
         let mut envs: Vec<LineWalk> = (0..width).map(|_| LineWalk::new(0.8, 0.4, 30)).collect();
         let point = protocol::EvalPoint { index: 2, agent_step: 40, repeat: 1, wall_s: 0.0 };
         let mut planner = Planner { agent, states: Vec::new(), step: 40 };
-        protocol::evaluate(&mut planner, &mut envs, 3, 5, &point, &mut run).unwrap();
+        protocol::evaluate(&mut planner, &mut envs, 3, 5, &point, &mut run, None).unwrap();
         drop(run);
         let rows = crate::run::read(&dir.join(crate::run::EVAL_CSV)).unwrap();
         let _ = std::fs::remove_dir_all(&dir);

@@ -28,6 +28,11 @@ struct SuiteFile {
     /// Where the cells' run directories go, relative to the working directory
     /// (default runs/<name>).
     out: Option<String>,
+    /// Record evaluation videos in every cell (`train --video`), at video_size and video_fps.
+    #[serde(default)]
+    video: bool,
+    video_size: Option<String>,
+    video_fps: Option<u32>,
     /// [algo.<algo>]: overrides for every cell of that algorithm.
     #[serde(default)]
     algo: BTreeMap<Spanned<String>, Overrides>,
@@ -59,6 +64,7 @@ pub struct Suite {
     pub eval_every: u64,
     pub eval_episodes: usize,
     pub out: PathBuf,
+    pub video: Option<gym::VideoSpec>,
     /// (task, algo) -> overrides in order.
     overrides: BTreeMap<(String, Algo), Vec<Override>>,
 }
@@ -151,6 +157,11 @@ impl Suite {
             }
         }
         let out = PathBuf::from(file.out.unwrap_or_else(|| format!("runs/{}", file.name)));
+        let video = match (file.video, file.video_size, file.video_fps) {
+            (true, size, fps) => Some(gym::VideoSpec::new(size.as_deref(), fps).map_err(|e| whole(e.to_string()))?),
+            (false, None, None) => None,
+            (false, _, _) => return Err(whole("video_size and video_fps need video = true".into())),
+        };
         Ok(Suite {
             name: file.name,
             path: path.to_path_buf(),
@@ -161,6 +172,7 @@ impl Suite {
             eval_every,
             eval_episodes,
             out,
+            video,
             overrides,
         })
     }
@@ -215,6 +227,7 @@ impl Cell {
         args.eval_envs = suite.eval_episodes;
         args.overrides = self.overrides.iter().map(|o| (o.key.clone(), o.value.clone())).collect();
         args.threads = threads;
+        args.video = suite.video;
         args
     }
 
@@ -295,6 +308,21 @@ horizon = 2
             .unwrap_err()
             .to_string();
         assert!(stray.contains("not in tasks"), "{stray}");
+    }
+
+    #[test]
+    fn video_keys_reach_every_cell_and_need_video_on() {
+        let on = "video = true\nvideo_size = \"64x48\"\nenv_steps";
+        let suite = Suite::load(&write("video", &GOOD.replace("env_steps", on))).unwrap();
+        let spec = gym::VideoSpec { width: 64, height: 48, fps: gym::VideoSpec::REFERENCE.fps };
+        assert!(suite.cells().iter().all(|c| c.train_args(&suite, 1).video == Some(spec)));
+        let off = Suite::load(&write("video-off", &GOOD.replace("env_steps", "video_fps = 30\nenv_steps")));
+        assert!(off.unwrap_err().to_string().contains("need video = true"));
+        let bad =
+            Suite::load(&write("video-bad", &GOOD.replace("env_steps", "video = true\nvideo_size = \"7\"\nenv_steps")));
+        assert!(bad.unwrap_err().to_string().contains("WIDTHxHEIGHT"));
+        let none = Suite::load(&write("video-none", GOOD)).unwrap();
+        assert!(none.cells().iter().all(|c| c.train_args(&none, 1).video.is_none()));
     }
 
     #[test]

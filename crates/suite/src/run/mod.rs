@@ -25,6 +25,8 @@ pub const MANIFEST: &str = "manifest.json";
 pub const EVAL_CSV: &str = "eval.csv";
 pub const TRAIN_CSV: &str = "train.csv";
 pub const DONE: &str = "done";
+/// Evaluation videos, `<env_step>.mp4` each.
+pub const VIDEOS: &str = "videos";
 
 /// Write a whole file so that readers see the old or the new contents, never a mix.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -103,6 +105,11 @@ impl RunDir {
 
     pub fn key(&self) -> &RunKey {
         &self.key
+    }
+
+    /// Where the video of the evaluation at `env_step` goes.
+    pub fn video_path(&self, env_step: u64) -> PathBuf {
+        self.path.join(VIDEOS).join(format!("{env_step}.mp4"))
     }
 
     /// Wall-clock seconds the run has taken so far, over all the processes that ran it.
