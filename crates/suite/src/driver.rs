@@ -30,7 +30,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     }
     let mut progress = Progress::default();
     if let Some((saved, files)) = &latest {
-        algo.load(files, saved)?;
+        checkpoints.restore(files, |dir| algo.load(dir, saved))?;
         algo.reseed(protocol::rng_seed(args.seed, saved.evals_done))?;
         progress = *saved;
     }

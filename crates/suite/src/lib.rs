@@ -34,8 +34,12 @@ pub enum SuiteError {
     Csv { path: PathBuf, line: Option<u64>, message: String },
     #[error("{}: not a valid manifest: {message}", path.display())]
     Manifest { path: PathBuf, message: String },
-    #[error("{}: not a usable checkpoint: {message}", path.display())]
-    Checkpoint { path: PathBuf, message: String },
+    #[error(
+        "{}: not a usable checkpoint: {message}. Delete {} to start the run again from step 0 (its rows are then written anew)",
+        path.display(),
+        root.display()
+    )]
+    Checkpoint { path: PathBuf, message: String, root: PathBuf },
     #[error("{}: no evaluations", path.display())]
     NoEvaluation { path: PathBuf },
     #[error(

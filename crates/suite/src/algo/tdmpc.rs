@@ -152,12 +152,16 @@ impl Algorithm for Tdmpc {
     fn load(&mut self, dir: &Path, _progress: &Progress) -> Result<()> {
         let path = dir.join(STATE);
         let named: HashMap<String, Tensor> = Tensor::load_multi(&path)
-            .map_err(|e| SuiteError::Checkpoint { path: path.clone(), message: e.to_string() })?
+            .map_err(|e| SuiteError::Checkpoint { path: path.clone(), message: e.to_string(), root: dir.into() })?
             .into_iter()
             .collect();
         let get = |k: &str| named.get(k).map(Tensor::shallow_clone);
         self.agent.load_state(&|k| get(&format!("agent.{k}")))?;
-        let missing = |what: &str| SuiteError::Checkpoint { path: path.clone(), message: format!("no {what} in it") };
+        let missing = |what: &str| SuiteError::Checkpoint {
+            path: path.clone(),
+            message: format!("no {what} in it"),
+            root: dir.into(),
+        };
         let cursor = Vec::<i64>::try_from(get("replay_cursor").ok_or_else(|| missing("replay_cursor"))?)?;
         let max_priority = f64::try_from(get("replay_max_priority").ok_or_else(|| missing("replay_max_priority"))?)?;
         let seeded = i64::try_from(get("seeded").ok_or_else(|| missing("seeded"))?)?;

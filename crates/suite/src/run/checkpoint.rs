@@ -51,9 +51,24 @@ impl Checkpoints {
         let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
         let progress: Progress = serde_json::from_str(&text).map_err(|e| SuiteError::Checkpoint {
             path: path.clone(),
-            message: format!("{e}; delete {} to start the run again", self.root.display()),
+            message: e.to_string(),
+            root: self.root.clone(),
         })?;
         Ok(Some((progress, self.files(progress.evals_done))))
+    }
+
+    /// Load the checkpoint in `files` with `load`; whatever fails (a truncated or corrupt
+    /// file, a missing one) is one error naming the file, its first line of reason (no C++
+    /// frames, no traceback), and what to do.
+    pub fn restore(&self, files: &Path, load: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+        load(files).map_err(|e| {
+            let (path, message) = match e {
+                SuiteError::Checkpoint { path, message, .. } => (path, message),
+                other => (files.to_path_buf(), other.to_string()),
+            };
+            let message = message.lines().next().unwrap_or_default().trim_end_matches('.').to_string();
+            SuiteError::Checkpoint { path, message, root: self.root.clone() }
+        })
     }
 
     /// Save checkpoint `progress.evals_done`: `write` puts the algorithm's files into the
