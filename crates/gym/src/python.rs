@@ -184,6 +184,10 @@ pub fn to_error(py: Python<'_>, err: PyErr, context: &str) -> GymError {
     if ours && ty.name().is_ok_and(|name| name == "UserError") {
         return GymError::Refused(err.value(py).to_string());
     }
+    // Nor is an OS error (a full disk, a missing file): its message names the file.
+    if err.is_instance_of::<pyo3::exceptions::PyOSError>(py) {
+        return GymError::Refused(format!("{context}: {}", err.value(py)));
+    }
     let traceback = err.traceback(py).and_then(|tb| tb.format().ok()).unwrap_or_default();
     GymError::Python {
         context: context.to_string(),

@@ -28,8 +28,10 @@ pub enum SuiteError {
     Tdmpc(#[from] tdmpc::TdmpcError),
     #[error(transparent)]
     Torch(#[from] tch::TchError),
-    #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    /// `op` names what was being done to `path` ("writing", "creating", ...). The OS error
+    /// is shown here and is not a `source`, so that error chains print it once.
+    #[error("{op} {}: {error}", path.display())]
+    Io { op: &'static str, path: PathBuf, error: std::io::Error },
     #[error("{}{}: {message}", path.display(), line.map(|l| format!(":{l}")).unwrap_or_default())]
     Csv { path: PathBuf, line: Option<u64>, message: String },
     #[error("{}: not a valid manifest: {message}", path.display())]

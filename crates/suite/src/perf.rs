@@ -52,7 +52,11 @@ pub fn run(opts: &PerfOptions) -> Result<()> {
     }
     print!("{replay}");
     if let Some(dir) = opts.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| SuiteError::Io { path: dir.into(), source })?;
+        std::fs::create_dir_all(dir).map_err(|source| SuiteError::Io {
+            op: "creating",
+            path: dir.into(),
+            error: source,
+        })?;
     }
     let table = |header: &str, line: fn(&PerfRow) -> String| {
         rows.iter().fold(format!("{header}\n"), |text, row| text + &line(row) + "\n")

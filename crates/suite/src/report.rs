@@ -73,7 +73,8 @@ pub fn collect(dir: &Path) -> Result<Runs> {
 }
 
 fn find_eval_csvs(dir: &Path, files: &mut Vec<PathBuf>) -> Result<()> {
-    let entries = std::fs::read_dir(dir).map_err(|source| SuiteError::Io { path: dir.into(), source })?;
+    let entries =
+        std::fs::read_dir(dir).map_err(|source| SuiteError::Io { op: "listing", path: dir.into(), error: source })?;
     let mut paths: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
     paths.sort();
     for path in paths {

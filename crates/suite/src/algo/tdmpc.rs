@@ -36,6 +36,20 @@ fn config_map(cfg: &Config) -> Map<String, Value> {
     cfg.entries().into_iter().map(|(k, v)| (k.to_string(), json!(v))).collect()
 }
 
+/// A byte buffer that libtorch writes a checkpoint into (it takes its stream by value).
+#[derive(Clone, Default)]
+struct SharedBytes(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for SharedBytes {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().map_err(|_| std::io::Error::other("checkpoint buffer poisoned"))?.extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
 /// A TD-MPC run: the agent, its replay buffer and its training env.
 pub struct Tdmpc {
     cfg: Config,
@@ -146,7 +160,13 @@ impl Algorithm for Tdmpc {
         named.push(("replay_cursor".into(), Tensor::from_slice(&[cursor, written])));
         named.push(("replay_max_priority".into(), Tensor::from_slice(&[max_priority])));
         named.push(("seeded".into(), Tensor::from_slice(&[i64::from(self.seeded)])));
-        Ok(Tensor::save_multi(&named, dir.join(STATE))?)
+        // Serialised in memory, then written by Rust: libtorch's own file writer aborts the
+        // process (an exception from a destructor) when the disk fills up.
+        let bytes = SharedBytes::default();
+        Tensor::save_multi_to_stream(&named, bytes.clone())?;
+        let path = dir.join(STATE);
+        let bytes = bytes.0.lock().map(|mut b| std::mem::take(&mut *b)).unwrap_or_default();
+        std::fs::write(&path, bytes).map_err(|source| SuiteError::Io { op: "writing", path, error: source })
     }
 
     fn load(&mut self, dir: &Path, _progress: &Progress) -> Result<()> {

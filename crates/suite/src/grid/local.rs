@@ -62,15 +62,26 @@ pub fn run(suite: &Suite, opts: &GridOptions) -> Result<GridSummary> {
         });
     }
     for cell in &stale {
-        std::fs::remove_dir_all(&cell.dir).map_err(|source| SuiteError::Io { path: cell.dir.clone(), source })?;
+        std::fs::remove_dir_all(&cell.dir).map_err(|source| SuiteError::Io {
+            op: "removing",
+            path: cell.dir.clone(),
+            error: source,
+        })?;
     }
 
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(signal, Arc::clone(&stop))
-            .map_err(|source| SuiteError::Io { path: "signal handler for SIGINT and SIGTERM".into(), source })?;
+        signal_hook::flag::register(signal, Arc::clone(&stop)).map_err(|source| SuiteError::Io {
+            op: "installing",
+            path: "a handler for SIGINT and SIGTERM".into(),
+            error: source,
+        })?;
     }
-    let exe = std::env::current_exe().map_err(|source| SuiteError::Io { path: "current_exe".into(), source })?;
+    let exe = std::env::current_exe().map_err(|source| SuiteError::Io {
+        op: "finding",
+        path: "this executable".into(),
+        error: source,
+    })?;
     let mut summary = GridSummary::default();
     let mut pending: VecDeque<Cell> = VecDeque::new();
     for cell in cells {
@@ -147,7 +158,7 @@ fn stale_cells(suite: &Suite, cells: &[Cell]) -> Result<Vec<Cell>> {
 
 fn spawn(exe: &Path, suite: &Suite, cell: &Cell, opts: &GridOptions) -> Result<Child> {
     fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SuiteError + '_ {
-        move |source| SuiteError::Io { path: path.to_path_buf(), source }
+        move |source| SuiteError::Io { op: "creating", path: path.to_path_buf(), error: source }
     }
     std::fs::create_dir_all(&cell.dir).map_err(io(&cell.dir))?;
     let _ = std::fs::remove_file(cell.failed_path());

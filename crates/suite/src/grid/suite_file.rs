@@ -93,7 +93,11 @@ impl Suite {
     /// each task exists and each override key is valid needs the environments and SB3:
     /// [`Suite::validate`].
     pub fn load(path: &Path) -> Result<Suite> {
-        let text = std::fs::read_to_string(path).map_err(|source| SuiteError::Io { path: path.into(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| SuiteError::Io {
+            op: "reading",
+            path: path.into(),
+            error: source,
+        })?;
         let whole = |message: String| SuiteError::Suite { at: path.display().to_string(), message };
         let file: SuiteFile = toml::from_str(&text).map_err(|e| whole(e.to_string().trim_end().to_string()))?;
         let at = |span: std::ops::Range<usize>| {

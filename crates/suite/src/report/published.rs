@@ -105,7 +105,8 @@ fn base_algo(algo: &str) -> &str {
 
 /// `<name>.csv` for the task `<family>:<name>` (or `<name>`): TD-MPC curves.
 fn by_task_name(dir: &Path, runs: &[RunKey]) -> Result<Vec<Curve>> {
-    let entries = std::fs::read_dir(dir).map_err(|source| SuiteError::Io { path: dir.into(), source })?;
+    let entries =
+        std::fs::read_dir(dir).map_err(|source| SuiteError::Io { op: "listing", path: dir.into(), error: source })?;
     let mut paths: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
     paths.sort();
     let mut tasks: Vec<&str> = runs.iter().map(|k| k.task.as_str()).collect();

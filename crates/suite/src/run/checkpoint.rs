@@ -76,7 +76,11 @@ impl Checkpoints {
     pub fn save(&self, progress: &Progress, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
         let dir = self.files(progress.evals_done);
         let _ = std::fs::remove_dir_all(&dir); // a partial one from a crash
-        std::fs::create_dir_all(&dir).map_err(|source| SuiteError::Io { path: dir.clone(), source })?;
+        std::fs::create_dir_all(&dir).map_err(|source| SuiteError::Io {
+            op: "creating",
+            path: dir.clone(),
+            error: source,
+        })?;
         write(&dir)?;
         let text = serde_json::to_string_pretty(progress).unwrap_or_default();
         write_atomic(&self.progress_path(), text.as_bytes())?;
@@ -113,7 +117,11 @@ mod tests {
         let checkpoints = Checkpoints::of(&dir);
         let write = |name: &'static str| {
             move |d: &Path| {
-                std::fs::write(d.join(name), "x").map_err(|source| SuiteError::Io { path: d.into(), source })
+                std::fs::write(d.join(name), "x").map_err(|source| SuiteError::Io {
+                    op: "writing",
+                    path: d.into(),
+                    error: source,
+                })
             }
         };
         assert_eq!(checkpoints.latest().unwrap(), None);

@@ -16,9 +16,17 @@ pub struct Lock {
 impl Lock {
     /// Take the lock of `dir` (creating it), or fail at once if another process holds it.
     pub fn acquire(dir: &Path) -> Result<Lock> {
-        std::fs::create_dir_all(dir).map_err(|source| SuiteError::Io { path: dir.into(), source })?;
+        std::fs::create_dir_all(dir).map_err(|source| SuiteError::Io {
+            op: "creating",
+            path: dir.into(),
+            error: source,
+        })?;
         let path: PathBuf = dir.join(".lock");
-        let file = File::create(&path).map_err(|source| SuiteError::Io { path: path.clone(), source })?;
+        let file = File::create(&path).map_err(|source| SuiteError::Io {
+            op: "creating",
+            path: path.clone(),
+            error: source,
+        })?;
         // SAFETY: flock on a file descriptor this function owns; released when the file is closed.
         if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
             return Err(SuiteError::Busy { dir: dir.into() });

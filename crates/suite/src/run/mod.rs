@@ -31,8 +31,8 @@ pub const VIDEOS: &str = "videos";
 /// Write a whole file so that readers see the old or the new contents, never a mix.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|source| SuiteError::Io { path: tmp.clone(), source })?;
-    std::fs::rename(&tmp, path).map_err(|source| SuiteError::Io { path: path.into(), source })
+    std::fs::write(&tmp, bytes).map_err(|source| SuiteError::Io { op: "writing", path: tmp.clone(), error: source })?;
+    std::fs::rename(&tmp, path).map_err(|source| SuiteError::Io { op: "replacing", path: path.into(), error: source })
 }
 
 /// Whether the run in `dir` has finished.
@@ -96,7 +96,11 @@ impl RunDir {
     /// Open (creating) the run in `path`. Resuming from `progress`, the rows written after
     /// that checkpoint are cut and the clock goes on from it.
     pub fn open(path: &Path, key: RunKey, progress: Option<&Progress>) -> Result<Self> {
-        std::fs::create_dir_all(path).map_err(|source| SuiteError::Io { path: path.into(), source })?;
+        std::fs::create_dir_all(path).map_err(|source| SuiteError::Io {
+            op: "creating",
+            path: path.into(),
+            error: source,
+        })?;
         let eval = CsvLog::open(&path.join(EVAL_CSV), progress.map(|p| p.eval_rows))?;
         let train = CsvLog::open(&path.join(TRAIN_CSV), progress.map(|p| p.train_rows))?;
         let wall_before = progress.map_or(0.0, |p| p.wall_s);

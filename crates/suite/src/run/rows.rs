@@ -154,7 +154,7 @@ consistency_loss,reward_loss,value_loss,pi_loss,grad_norm,wall_s";
 /// Every row of a CSV file, by column name; a malformed row is an error naming the file and
 /// line.
 pub fn read<R: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<R>> {
-    let file = File::open(path).map_err(|source| SuiteError::Io { path: path.into(), source })?;
+    let file = File::open(path).map_err(|source| SuiteError::Io { op: "reading", path: path.into(), error: source })?;
     let mut reader = csv::Reader::from_reader(file);
     reader.deserialize().map(|row| row.map_err(|e| csv_error(path, e))).collect()
 }
@@ -181,19 +181,28 @@ impl<R: Row> CsvLog<R> {
         let mut rows = 0;
         if let Some(keep) = keep.filter(|&k| k > 0) {
             let mut kept = csv::Writer::from_writer(Vec::new());
-            let file = File::open(path).map_err(|source| SuiteError::Io { path: path.into(), source })?;
+            let file = File::open(path).map_err(|source| SuiteError::Io {
+                op: "reading",
+                path: path.into(),
+                error: source,
+            })?;
             for record in csv::Reader::from_reader(file).records().take(keep) {
                 kept.write_record(&record.map_err(|e| csv_error(path, e))?).map_err(|e| csv_error(path, e))?;
                 rows += 1;
             }
-            let bytes = kept.into_inner().map_err(|e| SuiteError::Io { path: path.into(), source: e.into_error() })?;
+            let bytes = kept.into_inner().map_err(|e| SuiteError::Io {
+                op: "writing",
+                path: path.into(),
+                error: e.into_error(),
+            })?;
             text.push_str(&String::from_utf8_lossy(&bytes));
         }
         write_atomic(path, text.as_bytes())?;
-        let file = OpenOptions::new()
-            .append(true)
-            .open(path)
-            .map_err(|source| SuiteError::Io { path: path.into(), source })?;
+        let file = OpenOptions::new().append(true).open(path).map_err(|source| SuiteError::Io {
+            op: "opening",
+            path: path.into(),
+            error: source,
+        })?;
         let writer = csv::WriterBuilder::new().has_headers(false).from_writer(file);
         Ok(CsvLog { path: path.to_path_buf(), writer, rows, row: std::marker::PhantomData })
     }
@@ -205,7 +214,11 @@ impl<R: Row> CsvLog<R> {
     /// Append one row and flush it, so that a reader (or a crash) never sees half a row.
     pub fn append(&mut self, row: &R) -> Result<()> {
         self.writer.serialize(row).map_err(|e| csv_error(&self.path, e))?;
-        self.writer.flush().map_err(|source| SuiteError::Io { path: self.path.clone(), source })?;
+        self.writer.flush().map_err(|source| SuiteError::Io {
+            op: "writing",
+            path: self.path.clone(),
+            error: source,
+        })?;
         self.rows += 1;
         Ok(())
     }
