@@ -125,6 +125,7 @@ write_conf() {
     install -d -m 0755 /etc/slurm "$LOG_DIR" /var/lib/slurm
     install -d -m 0700 "$STATE_DIR"
     install -d -m 0755 "$SPOOL_DIR"
+    # Unquoted heredoc: $vars expand -- and so would backticks/$( ), keep those out of comments.
     new=$(cat <<EOF
 # Written by .ci/slurm-local.sh -- single-node test cluster, no cgroups, no slurmdbd.
 ClusterName=local
@@ -149,8 +150,8 @@ SlurmctldLogFile=$LOG_DIR/slurmctld.log
 SlurmdLogFile=$LOG_DIR/slurmd.log
 SlurmctldDebug=info
 SlurmdDebug=info
-# No accounting daemon: sacct cannot show jobs (see SLURM-NOTES.md). jobcomp/filetxt appends one
-# line per finished job (JobId, JobState, ExitCode, times, ...) to JobCompLoc.
+# No slurmdbd: plain sacct answers "Slurm accounting storage is disabled". jobcomp/filetxt appends
+# one line per finished run (JobId, JobState, ExitCode, ...) to JobCompLoc; read it with "sacct -c".
 AccountingStorageType=accounting_storage/none
 JobAcctGatherType=jobacct_gather/none
 JobCompType=jobcomp/filetxt
