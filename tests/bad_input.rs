@@ -57,9 +57,20 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
     std::fs::write(nan_runs.join("r/eval.csv"), nan_eval.replace(",500,", ",NaN,")).unwrap();
     let bad_suite = dir.join("bad.toml");
     std::fs::write(&bad_suite, std::fs::read_to_string(&suite).unwrap().replace("env_steps", "env_stepz")).unwrap();
+    let video_suite = dir.join("video.toml");
+    std::fs::write(
+        &video_suite,
+        std::fs::read_to_string(&suite).unwrap().replace("env_steps", "video_fps = 30\nenv_steps"),
+    )
+    .unwrap();
     let out = dir.join("out").to_string_lossy().into_owned();
-    let (runs, suite, nan_runs, bad_suite) =
-        (runs.to_str().unwrap(), suite.to_str().unwrap(), nan_runs.to_str().unwrap(), bad_suite.to_str().unwrap());
+    let (runs, suite, nan_runs, bad_suite, video_suite) = (
+        runs.to_str().unwrap(),
+        suite.to_str().unwrap(),
+        nan_runs.to_str().unwrap(),
+        bad_suite.to_str().unwrap(),
+        video_suite.to_str().unwrap(),
+    );
     let train = |extra: &[&str]| -> Vec<String> {
         let mut args = vec!["train", "--task", "gym:Pendulum-v1", "--env-steps", "100", "--out", out.as_str()];
         args.extend_from_slice(extra);
@@ -78,6 +89,10 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (train(&["--set", "precision=fp16"]), "fp32, bf16 or auto"),
         (train(&["--set", "noequals"]), "is not KEY=VALUE"),
         (train(&["--algo", "ppo"]), "unknown algorithm \"ppo\": use tdmpc or sac"),
+        (train(&["--video", "--video-size", "64"]), "WIDTHxHEIGHT"),
+        (train(&["--video", "--video-size", "65x64"]), "even sizes"),
+        (train(&["--video", "--video-fps", "0"]), "1 to 240"),
+        (train(&["--video-fps", "30"]), "--video"),
         (train(&["--device", "cuda:7"]), "CUDA device"),
         (train(&["--algo", "sac", "--set", "sac_protocol=nope"]), "no such SAC protocol"),
         (train(&["--algo", "sac", "--set", "learning_rat=1"]), "did you mean learning_rate"),
@@ -117,6 +132,7 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (vec!["grid".into(), suite.into(), "--jobs".into(), "0".into()], "--jobs"),
         (vec!["grid".into(), suite.into(), "--threads-per-job".into(), "0".into()], "--threads-per-job"),
         (vec!["grid".into(), bad_suite.into()], "env_stepz"),
+        (vec!["grid".into(), video_suite.into()], "video_size and video_fps need video = true"),
         (vec!["cell".into(), suite.into(), "--index".into(), "99".into()], "no cell 99: the suite has 1 cells"),
         (vec!["cell".into(), suite.into(), "--index".into(), "0".into(), "--threads".into(), "0".into()], "--threads"),
         (vec!["status".into(), bad_suite.into()], "env_stepz"),
@@ -124,6 +140,7 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (vec!["perf".into(), "--threads".into(), "0".into()], "--threads"),
         (vec!["perf".into(), "--precision".into(), "fp8".into()], "is not a precision"),
     ];
+    assert!(cases.len() >= 40, "the catalogue has {} cases", cases.len());
     let before = snapshot(&dir);
     for (args, expected) in &cases {
         let output = Command::new(env!("CARGO_BIN_EXE_tdmpc-bench")).args(args).output().unwrap();

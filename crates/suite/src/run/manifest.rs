@@ -115,6 +115,11 @@ impl Manifest {
             fields
         };
         let (old, new) = (fields(old), fields(self));
+        // The most telling difference first: another task says more than its config does.
+        const FIRST: [&str; 7] = ["task", "algo", "seed", "suite", "env_steps", "eval_every", "eval_episodes"];
+        let rank = |key: &str| FIRST.iter().position(|k| *k == key).unwrap_or(FIRST.len());
+        let mut new: Vec<(String, Value)> = new.into_iter().collect();
+        new.sort_by_key(|(key, _)| rank(key));
         let (key, was, now) = new.into_iter().find_map(|(key, value)| {
             let was = old.get(&key).cloned().unwrap_or(Value::Null);
             (was != value).then_some((key, was, value))
