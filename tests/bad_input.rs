@@ -97,6 +97,13 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (train(&["--algo", "sac", "--set", "sac_protocol=nope"]), "no such SAC protocol"),
         (train(&["--algo", "sac", "--set", "learning_rat=1"]), "did you mean learning_rate"),
         (train(&["--algo", "sac", "--set", "action_repeat=0"]), "expected a positive integer"),
+        (
+            train(&["--algo", "sac", "--set", "learning_rate=abc"]),
+            "SAC learning_rate='abc': expected a positive number",
+        ),
+        (train(&["--algo", "sac", "--set", "batch_size=-5"]), "SAC batch_size=-5: expected a whole number >= 1"),
+        (train(&["--algo", "sac", "--set", "gamma=nan"]), "SAC gamma='nan': expected a number in [0, 1]"),
+        (vec!["env-check".into(), "gym:CarRacing-v3".into()], "gym:CarRacing-v3 cannot be made here: Box2D"),
         (vec!["train".into(), "--task".into(), "dmx:cartpole-swingup".into(), "--out".into(), out.clone()], "dmx"),
         (vec!["env-check".into(), "gym:Pendulum-v9".into()], "unknown task id \"gym:Pendulum-v9\""),
         (vec!["env-check".into(), "pendulum".into()], "no family prefix"),

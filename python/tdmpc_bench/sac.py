@@ -143,6 +143,57 @@ def parse_overrides(pairs):
     return kwargs
 
 
+def _number(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _count(x, least):
+    return isinstance(x, int) and not isinstance(x, bool) and x >= least
+
+
+def _temperature(x):
+    if isinstance(x, str) and (x == "auto" or x.startswith("auto_")):
+        return x == "auto" or _positive(_float(x[len("auto_"):]))
+    return _positive(x)
+
+
+def _float(text):
+    try:
+        return float(text)
+    except ValueError:
+        return None
+
+
+def _positive(x):
+    return _number(x) and x > 0
+
+
+# What each common SB3 argument must be: checked for the whole resolved set, before anything
+# is built, so that a bad value is refused with its name rather than failing inside SB3.
+CHECKS = {
+    "learning_rate": (_positive, "a positive number, e.g. 3e-4"),
+    "buffer_size": (lambda x: _count(x, 1), "a whole number >= 1"),
+    "batch_size": (lambda x: _count(x, 1), "a whole number >= 1, e.g. 256"),
+    "learning_starts": (lambda x: _count(x, 0), "a whole number >= 0"),
+    "train_freq": (lambda x: _count(x, 1) or (isinstance(x, tuple) and len(x) == 2 and _count(x[0], 1)
+                                             and x[1] in ("step", "episode")),
+                   "a whole number of steps >= 1, or (n, 'step') or (n, 'episode')"),
+    "gradient_steps": (lambda x: _count(x, 1) or x == -1, "a whole number >= 1, or -1 (as many as steps taken)"),
+    "target_update_interval": (lambda x: _count(x, 1), "a whole number >= 1"),
+    "tau": (lambda x: _number(x) and 0 < x <= 1, "a number in (0, 1], e.g. 0.005"),
+    "gamma": (lambda x: _number(x) and 0 <= x <= 1, "a number in [0, 1], e.g. 0.99"),
+    "ent_coef": (_temperature, "'auto', 'auto_<initial value>' (e.g. auto_0.1) or a positive number"),
+    "target_entropy": (lambda x: x == "auto" or _number(x), "'auto' or a number"),
+    "policy_kwargs": (lambda x: isinstance(x, dict), "a dict, e.g. {'net_arch': [256, 256]}"),
+}
+
+
+def check(params):
+    for key, (ok, expected) in CHECKS.items():
+        if key in params and not ok(params[key]):
+            raise UserError(f"SAC {key}={params[key]!r}: expected {expected}")
+
+
 def resolve(pairs, domain, agent_steps):
     """-> (protocol name, SAC keyword arguments): the protocol named by `sac_protocol` (the
     default if none), its per-domain rows for the DMControl `domain`, then the overrides."""
@@ -157,6 +208,7 @@ def resolve(pairs, domain, agent_steps):
     params.update(parse_overrides([(k, v) for k, v in pairs if k != "sac_protocol"]))
     if params["buffer_size"] is None:
         params["buffer_size"] = max(int(agent_steps), 1)
+    check(params)
     return name, params
 
 
