@@ -73,19 +73,23 @@ fn assert_same_rows(run: &Path, reference: &Path, what: &str) {
     }
 }
 
-/// Kill moments, random but the same in every run of the test (a small LCG).
-struct Moments(u64);
+/// Kill moments: random fractions (5% to 40%) of a whole run's wall time, the same in every
+/// run of the test (a small LCG), so that kills land whatever the machine's speed.
+struct Moments {
+    state: u64,
+    whole: Duration,
+}
 
 impl Moments {
     fn next(&mut self) -> Duration {
-        self.0 = self.0.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
-        Duration::from_millis(1_000 + (self.0 >> 33) % 5_000)
+        self.state = self.state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        self.whole.mul_f64(0.05 + 0.35 * ((self.state >> 11) as f64 / (1u64 << 53) as f64))
     }
 }
 
 /// Start `command` up to `kills` times, SIGKILLing it at a random moment each time it is
 /// still running then; then run it to the end. Returns the kills that hit a running process.
-fn kill_and_finish(command: impl Fn() -> Command, kills: usize, moments: &mut Moments) -> usize {
+fn kill_and_finish(command: impl Fn() -> Command, kills: usize, moments: &mut Moments, marker: &Path) -> usize {
     let mut landed = 0;
     for _ in 0..kills {
         let mut child = command().stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
@@ -99,26 +103,37 @@ fn kill_and_finish(command: impl Fn() -> Command, kills: usize, moments: &mut Mo
         child.kill().unwrap();
         child.wait().unwrap();
         landed += 1;
-        std::thread::sleep(Duration::from_millis(500)); // a grid's cells die with it
+        gone(marker);
     }
     let out = command().output().unwrap();
     assert!(out.status.success(), "{}", text(&out));
     landed
 }
 
+/// Wait until no process names `marker` on its command line (a killed grid's cells die
+/// with it, a moment later; until then they hold their run directories' locks).
+fn gone(marker: &Path) {
+    let start = Instant::now();
+    while Command::new("pgrep").arg("-f").arg(marker).output().unwrap().status.success() {
+        assert!(start.elapsed() < Duration::from_secs(60), "processes of {} outlived their kill", marker.display());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 #[test]
 fn sigkill_at_random_moments_loses_and_doubles_no_row() {
     let dir = tempdir("faults", "kills");
     let reference = |algo: &str| dir.join(format!("reference-{algo}"));
+    let start = Instant::now();
     for algo in ["tdmpc", "sac"] {
         let out = train(algo, TASK, &reference(algo)).output().unwrap();
         assert!(out.status.success(), "{}", text(&out));
     }
-    let mut moments = Moments(20_261_216);
-    let mut landed = 0;
+    let mut moments = Moments { state: 20_261_216, whole: start.elapsed() / 2 };
+    let mut landed = Vec::new();
     for algo in ["tdmpc", "sac"] {
         let killed = dir.join(format!("train-{algo}"));
-        landed += kill_and_finish(|| train(algo, TASK, &killed), 3, &mut moments);
+        landed.push(kill_and_finish(|| train(algo, TASK, &killed), 4, &mut moments, &killed));
         assert_same_rows(&killed, &reference(algo), &format!("train {algo}"));
     }
     let cells = dir.join("cells");
@@ -130,7 +145,7 @@ fn sigkill_at_random_moments_loses_and_doubles_no_row() {
             cmd.arg(&cells_suite);
             cmd
         };
-        landed += kill_and_finish(cell, 1, &mut moments);
+        landed.push(kill_and_finish(cell, 2, &mut moments, &cells_suite));
         assert_same_rows(&cell_dir(&cells, TASK, algo), &reference(algo), &format!("cell {algo}"));
     }
     let grid = dir.join("grid");
@@ -140,11 +155,12 @@ fn sigkill_at_random_moments_loses_and_doubles_no_row() {
         cmd.arg(&grid_suite);
         cmd
     };
-    landed += kill_and_finish(run_grid, 3, &mut moments);
+    landed.push(kill_and_finish(run_grid, 3, &mut moments, &grid_suite));
     for algo in ["tdmpc", "sac"] {
         assert_same_rows(&cell_dir(&grid, TASK, algo), &reference(algo), &format!("grid {algo}"));
     }
-    assert!(landed >= 10, "only {landed} kills hit a running process");
+    let total: usize = landed.iter().sum();
+    assert!(total >= 10, "only {total} kills hit a running process (train, train, cell, cell, grid: {landed:?})");
 }
 
 /// Every file under `dir` with its bytes.
@@ -173,8 +189,9 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
-/// A run of `algo` killed once a checkpoint after its second evaluation is on disk.
-fn killed_after_a_checkpoint(algo: &str, out: &Path) {
+/// A run of `algo` killed once a checkpoint after its second evaluation is on disk; returns
+/// the checkpoint's directory name (the evaluations done).
+fn killed_after_a_checkpoint(algo: &str, out: &Path) -> String {
     let mut child = train(algo, TASK, out).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
     let progress = out.join("checkpoint/progress.json");
     let start = Instant::now();
@@ -185,7 +202,11 @@ fn killed_after_a_checkpoint(algo: &str, out: &Path) {
     }
     child.kill().unwrap();
     child.wait().unwrap();
+    let progress: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&progress).unwrap()).unwrap();
+    progress["evals_done"].to_string()
 }
+
+type Damage = Box<dyn Fn(&Path)>;
 
 #[test]
 fn a_truncated_or_corrupt_checkpoint_is_named_and_changes_nothing() {
@@ -193,13 +214,13 @@ fn a_truncated_or_corrupt_checkpoint_is_named_and_changes_nothing() {
     for (algo, files) in [("tdmpc", &["tdmpc.ot"][..]), ("sac", &["sac_model.zip", "sac_replay.pkl"][..])] {
         let (pristine, run, reference) =
             (dir.join(format!("{algo}-pristine")), dir.join(algo), dir.join(format!("{algo}-reference")));
-        killed_after_a_checkpoint(algo, &pristine);
-        let mut damages: Vec<(PathBuf, Box<dyn Fn(&Path)>)> = vec![(
+        let checkpoint = killed_after_a_checkpoint(algo, &pristine);
+        let mut damages: Vec<(PathBuf, Damage)> = vec![(
             PathBuf::from("checkpoint/progress.json"),
             Box::new(|p: &Path| std::fs::write(p, "{\"agent_step\": 1").unwrap()),
         )];
         for file in files {
-            let file = PathBuf::from("checkpoint/2").join(file);
+            let file = PathBuf::from("checkpoint").join(&checkpoint).join(file);
             let truncate = |p: &Path| {
                 let bytes = std::fs::read(p).unwrap();
                 std::fs::write(p, &bytes[..bytes.len() / 2]).unwrap();
@@ -216,8 +237,13 @@ fn a_truncated_or_corrupt_checkpoint_is_named_and_changes_nothing() {
             let said = text(&out);
             assert_eq!(out.status.code(), Some(1), "{algo} {file:?}: {said}");
             assert!(said.contains("not a usable checkpoint") && said.contains("Delete"), "{algo} {file:?}: {said}");
+            // TD-MPC's one file is named; SAC's model and replay load together, their directory is.
             let named = run.join(file);
-            let shown = if file.ends_with("progress.json") { named } else { named.parent().unwrap().to_path_buf() };
+            let shown = if algo == "tdmpc" || file.ends_with("progress.json") {
+                named
+            } else {
+                named.parent().unwrap().to_path_buf()
+            };
             assert!(said.contains(&shown.display().to_string()), "{algo} {file:?} names the file: {said}");
             for noise in ["frame #", "Traceback", "panicked"] {
                 assert!(!said.contains(noise), "{algo} {file:?}: {said}");
@@ -261,8 +287,12 @@ impl Drop for Tmpfs {
 fn a_full_disk_is_a_clear_error_and_the_run_resumes_once_there_is_room() {
     let dir = tempdir("faults", "full-disk");
     let Some(disk) = Tmpfs::mount(&dir.join("disk"), "48k") else {
-        // Mounting needs root (CI runs as root); said, not passed silently.
-        eprintln!("SKIPPED a_full_disk_is_a_clear_error...: cannot mount a tmpfs here (not root?)");
+        // Mounting needs root (CI runs as root). Elsewhere it fails, unless skipped by name.
+        assert!(
+            std::env::var_os("TDMPC_BENCH_SKIP_FULL_DISK").is_some(),
+            "cannot mount a tmpfs here (not root?): run as root, or set TDMPC_BENCH_SKIP_FULL_DISK=1 to skip this test"
+        );
+        eprintln!("SKIPPED (TDMPC_BENCH_SKIP_FULL_DISK): cannot mount a tmpfs here");
         return;
     };
     for (algo, says) in [("tdmpc", "writing "), ("sac", "saving the SAC checkpoint: ")] {
@@ -276,7 +306,7 @@ fn a_full_disk_is_a_clear_error_and_the_run_resumes_once_there_is_room() {
         let reference = dir.join(format!("reference-{algo}"));
         assert!(train(algo, TASK, &reference).output().unwrap().status.success());
         let (kept, whole) = (rows(&run.join("eval.csv")), rows(&reference.join("eval.csv")));
-        assert!(kept.len() >= 1 + 2 && whole.starts_with(&kept), "{algo}: the evaluations before are kept: {kept:?}");
+        assert!(kept.len() > 2 && whole.starts_with(&kept), "{algo}: the evaluations before are kept: {kept:?}");
         disk.resize("1g"); // SB3 pickles its whole preallocated replay buffer
         let out = train(algo, TASK, &run).output().unwrap();
         assert!(out.status.success(), "{algo}: {}", text(&out));

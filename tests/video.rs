@@ -79,6 +79,18 @@ fn videos_of_the_first_eval_episode_and_the_same_results_as_without() {
 }
 
 #[test]
+fn with_fewer_eval_envs_than_episodes_only_the_first_episode_is_recorded() {
+    let dir = tempdir("video", "sequential");
+    let extra = ["--eval-envs", "1", "--eval-episodes", "3", "--video", "--video-size", "32x32"];
+    let args = ["train", "--task", "dmc:cartpole-swingup", "--env-steps", "1000", "--eval-every", "1000"];
+    let fast = ["--set", "seed_steps=400", "--set", "num_samples=32", "--set", "num_elites=4", "--set", "mlp_dim=32"];
+    let run = bench(&[&args[..], &extra, &fast, &["--threads", "1", "--out", dir.to_str().unwrap()]].concat());
+    assert!(run.status.success(), "{}", text(&run));
+    assert_eq!(decode(&dir.join("videos/1000.mp4")), (126, 32, 32), "one episode, not three");
+    assert_eq!(results(&dir).len(), 1 + 2 * 3);
+}
+
+#[test]
 fn an_env_that_cannot_render_runs_without_videos_and_says_why() {
     let dir = tempdir("video", "pendulum");
     let args = ["train", "--task", "gym:Pendulum-v1", "--algo", "sac", "--set", "sac_protocol=sb3", "--video"];
@@ -89,6 +101,20 @@ fn an_env_that_cannot_render_runs_without_videos_and_says_why() {
     assert!(message.contains("no evaluation videos for this run: gym:Pendulum-v1 cannot render"), "{message}");
     assert!(!message.contains("Traceback"), "{message}");
     assert!(!dir.join("videos").exists());
+
+    // A user's env whose constructor takes no render_mode: the same warning, no traceback.
+    let fixtures = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures"));
+    let out = dir.join("user");
+    let args = ["train", "--task", "gym:myenvs:MyLine-v0", "--algo", "sac", "--set", "sac_protocol=sb3", "--video"];
+    let run = Command::new(env!("CARGO_BIN_EXE_tdmpc-bench"))
+        .args(args)
+        .args(["--env-steps", "100", "--eval-episodes", "1", "--out", out.to_str().unwrap()])
+        .env("PYTHONPATH", fixtures)
+        .output()
+        .unwrap();
+    let message = text(&run);
+    assert!(run.status.success(), "{message}");
+    assert!(message.contains("gym:myenvs:MyLine-v0 cannot render") && !message.contains("Traceback"), "{message}");
 
     let bad = bench(&["train", "--task", "gym:Pendulum-v1", "--video", "--video-size", "64", "--out", "unused"]);
     assert!(!bad.status.success() && text(&bad).contains("WIDTHxHEIGHT"), "{}", text(&bad));

@@ -286,7 +286,10 @@ def _rendering(env_id, task_id, size):
     try:
         env = gym.make(env_id, render_mode="rgb_array", width=size[0], height=size[1])
     except TypeError:
-        env = gym.make(env_id, render_mode="rgb_array")
+        try:
+            env = gym.make(env_id, render_mode="rgb_array")
+        except TypeError as e:
+            raise UserError(f"{task_id} cannot render: it takes no render_mode ({e})") from None
     if "rgb_array" not in env.metadata.get("render_modes", []):
         raise UserError(f"{task_id} cannot render: it offers no rgb_array render mode")
     return env
@@ -294,6 +297,10 @@ def _rendering(env_id, task_id, size):
 
 def _resized(frame, width, height):
     frame = np.asarray(frame, dtype=np.uint8)
+    if frame.ndim == 2:  # grayscale
+        frame = np.stack([frame] * 3, axis=-1)
+    if frame.ndim != 3 or frame.shape[2] < 3:
+        raise UserError(f"rendered a frame of shape {frame.shape}, not height x width x RGB")
     if frame.shape[:2] != (height, width):
         from PIL import Image
 
@@ -365,7 +372,7 @@ class Bridge:
         own = getattr(self.env.unwrapped, "render_frame", None)
         frame = own(width, height) if own is not None else self.env.render()
         if frame is None:
-            raise UserError(f"{self.env} rendered nothing")
+            raise UserError("rendered nothing")
         return _resized(frame, width, height).reshape(-1)
 
 

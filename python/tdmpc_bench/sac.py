@@ -154,7 +154,7 @@ def _count(x, least):
 def _temperature(x):
     if isinstance(x, str) and (x == "auto" or x.startswith("auto_")):
         return x == "auto" or _positive(_float(x[len("auto_"):]))
-    return _positive(x)
+    return _number(x) and x >= 0  # a fixed temperature; 0 is SAC without entropy
 
 
 def _float(text):
@@ -178,11 +178,11 @@ CHECKS = {
     "train_freq": (lambda x: _count(x, 1) or (isinstance(x, tuple) and len(x) == 2 and _count(x[0], 1)
                                              and x[1] in ("step", "episode")),
                    "a whole number of steps >= 1, or (n, 'step') or (n, 'episode')"),
-    "gradient_steps": (lambda x: _count(x, 1) or x == -1, "a whole number >= 1, or -1 (as many as steps taken)"),
+    "gradient_steps": (lambda x: _count(x, 0) or x == -1, "a whole number >= 0, or -1 (as many as steps taken)"),
     "target_update_interval": (lambda x: _count(x, 1), "a whole number >= 1"),
     "tau": (lambda x: _number(x) and 0 < x <= 1, "a number in (0, 1], e.g. 0.005"),
     "gamma": (lambda x: _number(x) and 0 <= x <= 1, "a number in [0, 1], e.g. 0.99"),
-    "ent_coef": (_temperature, "'auto', 'auto_<initial value>' (e.g. auto_0.1) or a positive number"),
+    "ent_coef": (_temperature, "'auto', 'auto_<initial value>' (e.g. auto_0.1) or a number >= 0"),
     "target_entropy": (lambda x: x == "auto" or _number(x), "'auto' or a number"),
     "policy_kwargs": (lambda x: isinstance(x, dict), "a dict, e.g. {'net_arch': [256, 256]}"),
 }

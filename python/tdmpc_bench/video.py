@@ -22,3 +22,8 @@ class Writer:
 
     def close(self):
         self._frames.close()
+
+
+def check():
+    """Raise if the encoder cannot run (the ffmpeg binary the wheel ships is found here)."""
+    imageio_ffmpeg.get_ffmpeg_exe()

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The long fuzz run of crates/suite/tests/fuzz.rs: batches of PROPTEST_CASES cases per
 # property, each batch with its own RNG seed, until SECONDS_TOTAL have passed or a property
-# fails (proptest then saves the failing case under crates/suite/proptest-regressions/).
+# fails (proptest then saves the failing case in crates/suite/tests/fuzz.proptest-regressions).
 # Run from the repository root with the Makefile's build environment, e.g.
-#   make test  (once, to build), then  bash results/fuzz/run.sh 1800 | tee results/fuzz/long-run.log
+#   make test  (once, to build), then  bash results/fuzz/run.sh 1800 > results/fuzz/long-run.log
 set -euo pipefail
 total=${1:-1800}
 cases=${PROPTEST_CASES:-50000}

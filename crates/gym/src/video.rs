@@ -61,17 +61,28 @@ pub struct Frame {
 }
 
 /// An mp4 being written. It is written under a `.partial.mp4` name and renamed when
-/// finished, so a file named `<name>.mp4` is always a whole video.
+/// finished, so a file named `<name>.mp4` is always a whole video; one dropped unfinished
+/// (an error mid-episode) is removed.
 #[derive(Debug)]
 pub struct VideoWriter {
-    writer: Py<PyAny>,
+    /// The Python writer, until the video is finished or dropped.
+    writer: Option<Py<PyAny>>,
     spec: VideoSpec,
     partial: PathBuf,
     path: PathBuf,
-    frames: u64,
 }
 
 impl VideoWriter {
+    /// Check that the encoder loads (imageio-ffmpeg and its ffmpeg), before a run relies on it.
+    pub fn check_encoder() -> Result<()> {
+        Python::attach(|py| {
+            python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?
+                .call_method0("check")
+                .map(|_| ())
+                .map_err(|e| to_error(py, e, "loading the video encoder"))
+        })
+    }
+
     pub fn create(path: &Path, spec: VideoSpec) -> Result<Self> {
         let partial = path.with_extension("partial.mp4");
         if let Some(dir) = path.parent() {
@@ -86,7 +97,7 @@ impl VideoWriter {
                 .map(Bound::unbind)
                 .map_err(|e| to_error(py, e, &context))
         })?;
-        Ok(VideoWriter { writer, spec, partial, path: path.to_path_buf(), frames: 0 })
+        Ok(VideoWriter { writer: Some(writer), spec, partial, path: path.to_path_buf() })
     }
 
     /// Append a frame, which must have the video's size.
@@ -104,31 +115,43 @@ impl VideoWriter {
                 self.spec.height
             )));
         }
+        let Some(writer) = &self.writer else { return Ok(()) };
         Python::attach(|py| {
-            self.writer
+            writer
                 .bind(py)
                 .call_method1("append", (PyBytes::new(py, &frame.rgb),))
                 .map(|_| ())
                 .map_err(|e| to_error(py, e, &format!("writing {}", self.partial.display())))
-        })?;
-        self.frames += 1;
-        Ok(())
+        })
     }
 
-    /// Close the file and give it its name; returns the number of frames written.
-    pub fn finish(self) -> Result<u64> {
+    /// Close the file and give it its name.
+    pub fn finish(mut self) -> Result<()> {
+        self.close()?;
+        std::fs::rename(&self.partial, &self.path).map_err(|e| GymError::Io {
+            what: format!("renaming {} to {}", self.partial.display(), self.path.display()),
+            e,
+        })
+    }
+
+    fn close(&mut self) -> Result<()> {
+        let Some(writer) = self.writer.take() else { return Ok(()) };
         Python::attach(|py| {
-            self.writer
+            writer
                 .bind(py)
                 .call_method0("close")
                 .map(|_| ())
                 .map_err(|e| to_error(py, e, &format!("closing {}", self.partial.display())))
-        })?;
-        std::fs::rename(&self.partial, &self.path).map_err(|e| GymError::Io {
-            what: format!("renaming {} to {}", self.partial.display(), self.path.display()),
-            e,
-        })?;
-        Ok(self.frames)
+        })
+    }
+}
+
+impl Drop for VideoWriter {
+    fn drop(&mut self) {
+        if self.writer.is_some() {
+            let _ = self.close();
+            let _ = std::fs::remove_file(&self.partial);
+        }
     }
 }
 

@@ -2,7 +2,7 @@
 //! evaluate, checkpoint and reseed every `eval_every` env steps, training in between, until
 //! the budget; then finish the run directory.
 
-use gym::VideoSpec;
+use gym::{VideoSpec, VideoWriter};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
 
@@ -15,6 +15,7 @@ use crate::{Result, SuiteError};
 /// Run (or resume) one training run, holding its directory's lock; returns the final
 /// evaluation's mean return.
 pub fn train(args: &TrainArgs) -> Result<f64> {
+    algo::config(args)?; // bad overrides are refused before the directory is touched
     let _lock = Lock::acquire(&args.out)?;
     let mut algo = algo::build(args, protocol::rng_seed(args.seed, 0))?;
     let mut sections = algo.sections();
@@ -144,7 +145,9 @@ fn eval_envs(args: &TrainArgs, action_repeat: usize) -> Result<(Vec<EvalEnv>, Op
     let mut envs = Vec::with_capacity(count);
     let mut video = args.video;
     if let Some(spec) = video {
-        match gym::make_rendering(&args.task, args.seed, Some(action_repeat), (spec.width, spec.height)) {
+        match VideoWriter::check_encoder()
+            .and_then(|()| gym::make_rendering(&args.task, args.seed, Some(action_repeat), (spec.width, spec.height)))
+        {
             Ok(env) => envs.push(env),
             Err(e) => {
                 eprintln!("warning: no evaluation videos for this run: {e}");

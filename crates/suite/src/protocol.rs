@@ -86,7 +86,7 @@ pub fn evaluate(
         for (env, &s) in batch.iter_mut().zip(&seeds) {
             obs.push(env.reset(s)?.0);
         }
-        record(&mut recording, &mut batch[0])?;
+        record(&mut recording, &mut batch[0]);
         actor.start_episodes(&seeds);
         let mut active: Vec<usize> = (0..batch.len()).collect();
         while !active.is_empty() {
@@ -96,7 +96,7 @@ pub fn evaluate(
             for (&i, action) in active.iter().zip(&actions) {
                 let step = batch[i].step(action)?;
                 if i == 0 {
-                    record(&mut recording, &mut batch[0])?;
+                    record(&mut recording, &mut batch[0]);
                 }
                 let outcome = &mut outcomes[first + i];
                 outcome.ret += step.reward;
@@ -113,8 +113,10 @@ pub fn evaluate(
             }
             active = still;
         }
-        if let Some(writer) = recording.take() {
-            writer.finish()?;
+        if let Some(writer) = recording.take()
+            && let Err(e) = writer.finish()
+        {
+            eprintln!("warning: no video of this evaluation: {e}");
         }
     }
     let key = run.key().clone();
@@ -141,12 +143,15 @@ pub fn evaluate(
     Ok(mean)
 }
 
-/// A frame of `env` into the video, while one is being recorded.
-fn record(recording: &mut Option<VideoWriter>, env: &mut impl Env) -> Result<()> {
-    if let Some(writer) = recording {
-        writer.push(&env.render()?)?;
+/// A frame of `env` into the video, while one is being recorded. A video that fails stops
+/// (its partial file removed) with a warning; the evaluation goes on, its rows unchanged.
+fn record(recording: &mut Option<VideoWriter>, env: &mut impl Env) {
+    if let Some(writer) = recording
+        && let Err(e) = env.render().and_then(|frame| writer.push(&frame))
+    {
+        eprintln!("warning: no video of this evaluation: {e}");
+        *recording = None;
     }
-    Ok(())
 }
 
 #[cfg(test)]

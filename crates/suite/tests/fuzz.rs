@@ -4,6 +4,8 @@
 //! `make test` runs the default number of cases; a long run: PROPTEST_CASES=N (see
 //! results/fuzz/README.md for what the long runs found).
 
+#![allow(clippy::unwrap_used)] // test set-up: a failure here is a test failure
+
 use std::path::{Path, PathBuf};
 
 use proptest::prelude::*;
@@ -32,7 +34,7 @@ const EVAL: &str = "schema,suite,task,algo,seed,env_step,agent_step,episode,retu
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("tdmpc-bench-fuzz-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap_or_default();
+    std::fs::create_dir_all(&dir).unwrap();
     dir
 }
 
@@ -67,7 +69,7 @@ fn mutated(seed: &'static str) -> impl Strategy<Value = String> {
 
 fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
     let path = dir.join(name);
-    std::fs::write(&path, bytes).unwrap_or_default();
+    std::fs::write(&path, bytes).unwrap();
     path
 }
 
@@ -101,8 +103,11 @@ proptest! {
         // A resume's cut either fails or leaves the header and at most `keep` rows.
         if let Ok(log) = CsvLog::<EvalRow>::open(&path, Some(keep)) {
             prop_assert!(log.rows() <= keep);
-            let text = std::fs::read_to_string(&path).unwrap_or_default();
+            drop(log);
+            let text = std::fs::read_to_string(&path).unwrap();
             prop_assert!(text.starts_with("schema,suite,task,algo,seed,env_step"));
+            let records = csv::Reader::from_reader(text.as_bytes()).records().count();
+            prop_assert!(records <= keep, "{} records after a cut to {}", records, keep);
         }
     }
 

@@ -160,12 +160,17 @@ impl Algorithm for Tdmpc {
         named.push(("replay_cursor".into(), Tensor::from_slice(&[cursor, written])));
         named.push(("replay_max_priority".into(), Tensor::from_slice(&[max_priority])));
         named.push(("seeded".into(), Tensor::from_slice(&[i64::from(self.seeded)])));
-        // Serialised in memory, then written by Rust: libtorch's own file writer aborts the
-        // process (an exception from a destructor) when the disk fills up.
+        // Serialised in memory (the checkpoint's size again, briefly), then written by Rust:
+        // libtorch's own file writer aborts the process (an exception from a destructor) when
+        // the disk fills up.
         let bytes = SharedBytes::default();
         Tensor::save_multi_to_stream(&named, bytes.clone())?;
         let path = dir.join(STATE);
-        let bytes = bytes.0.lock().map(|mut b| std::mem::take(&mut *b)).unwrap_or_default();
+        let bytes = std::mem::take(&mut *bytes.0.lock().map_err(|_| SuiteError::Io {
+            op: "serialising",
+            path: path.clone(),
+            error: std::io::Error::other("the buffer's lock was poisoned"),
+        })?);
         std::fs::write(&path, bytes).map_err(|source| SuiteError::Io { op: "writing", path, error: source })
     }
 

@@ -64,6 +64,8 @@ impl Checkpoints {
         load(files).map_err(|e| {
             let (path, message) = match e {
                 SuiteError::Checkpoint { path, message, .. } => (path, message),
+                // The machine's fault (permissions, I/O), not the checkpoint's: said as it is.
+                io @ SuiteError::Io { .. } => return io,
                 other => (files.to_path_buf(), other.to_string()),
             };
             let message = message.lines().next().unwrap_or_default().trim_end_matches('.').to_string();
