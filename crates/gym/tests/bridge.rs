@@ -174,16 +174,16 @@ fn unknown_task_names_the_near_matches() {
 }
 
 #[test]
-fn python_exceptions_carry_the_traceback() {
+fn a_missing_dependency_is_refused_with_its_hint() {
     let _python = serial();
-    // Registered in Gymnasium, but Box2D is not in the venv: Gymnasium raises on make.
+    // Registered in Gymnasium, but Box2D is not in the venv: the user's to fix, no traceback.
     let err = PyEnv::make(&task("gym:LunarLander-v3"), 0).unwrap_err();
     match &err {
-        GymError::Python { traceback, message, .. } => {
-            assert!(traceback.contains("envs.py"), "traceback names our factory: {traceback}");
-            assert!(message.to_lowercase().contains("box2d"), "{message}");
+        GymError::Refused(message) => {
+            assert!(message.contains("gym:LunarLander-v3 cannot be made here"), "{message}");
+            assert!(message.to_lowercase().contains("box2d") && message.contains("pip install"), "{message}");
         }
-        other => panic!("expected a Python error, got {other}"),
+        other => panic!("expected a refusal, got {other}"),
     }
 }
 
