@@ -22,6 +22,9 @@ const SOURCE_PATH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tdm
 /// The files of a SAC checkpoint: SB3's model and its replay buffer.
 const MODEL: &str = "sac_model.zip";
 const BUFFER: &str = "sac_replay.pkl";
+/// The updates counted into train.csv rows so far. SB3's own count can be one ahead at a
+/// checkpoint (an update after the last finished episode, which the next row counts).
+const COUNTED: &str = "sac_updates_counted.txt";
 
 fn sac_module(py: Python<'_>) -> Result<Bound<'_, PyModule>> {
     Ok(gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?)
@@ -236,7 +239,13 @@ impl Algorithm for Sac {
             sac_module(py)?
                 .call_method1("save", (self.model.bind(py), path_text(dir, MODEL), path_text(dir, BUFFER)))
                 .map_err(py_err(py, "saving the SAC checkpoint"))?;
-            Ok(())
+            Ok::<_, SuiteError>(())
+        })?;
+        let path = dir.join(COUNTED);
+        std::fs::write(&path, self.updates_so_far.to_string()).map_err(|error| SuiteError::Io {
+            op: "writing",
+            path,
+            error,
         })
     }
 
@@ -246,7 +255,15 @@ impl Algorithm for Sac {
             let model = sac_module(py)?
                 .call_method1("load", (&self.handle, self.dims.0, self.dims.1, self.threads, model, buffer))
                 .map_err(py_err(py, "loading the SAC checkpoint"))?;
-            self.updates_so_far = model.getattr("_n_updates").and_then(|n| n.extract()).unwrap_or(0);
+            let sb3_count = model.getattr("_n_updates").and_then(|n| n.extract()).unwrap_or(0);
+            self.updates_so_far = match std::fs::read_to_string(dir.join(COUNTED)) {
+                Ok(text) => text.trim().parse().map_err(|_| SuiteError::Checkpoint {
+                    path: dir.join(COUNTED),
+                    message: format!("{text:?} is not a count"),
+                    root: dir.into(),
+                })?,
+                Err(_) => sb3_count, // a checkpoint from before the file existed
+            };
             self.model = model.unbind();
             let mut handle = self.handle.borrow_mut(py);
             (handle.episodes, handle.agent_step) = (progress.episodes, progress.agent_step);
