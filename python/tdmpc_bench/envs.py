@@ -260,10 +260,14 @@ def _gymnasium(env_id, task_id, render_size=None):
     """A Gymnasium env with flat float32 observations and actions in [-1, 1]."""
     if env_id not in gym.envs.registry:
         raise KeyError(f"unknown task id {task_id!r}")
+    missing = None
     try:
         env = gym.make(env_id) if render_size is None else _rendering(env_id, task_id, render_size)
     except gym.error.DependencyNotInstalled as e:
-        raise UserError(f"{task_id} cannot be made here: {e}") from None
+        missing = str(e)
+    if missing is not None:
+        # Raised outside the handler: the failed make's frames are not kept as its context.
+        raise UserError(f"{task_id} cannot be made here: {missing}")
     if not _flattenable(env.observation_space):
         raise UserError(
             f"{task_id}: its observation space {env.observation_space} is not supported: observations must be a Box "

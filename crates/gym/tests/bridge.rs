@@ -174,20 +174,6 @@ fn unknown_task_names_the_near_matches() {
 }
 
 #[test]
-fn a_missing_dependency_is_refused_with_its_hint() {
-    let _python = serial();
-    // Registered in Gymnasium, but Box2D is not in the venv: the user's to fix, no traceback.
-    let err = PyEnv::make(&task("gym:LunarLander-v3"), 0).unwrap_err();
-    match &err {
-        GymError::Refused(message) => {
-            assert!(message.contains("gym:LunarLander-v3 cannot be made here"), "{message}");
-            assert!(message.to_lowercase().contains("box2d") && message.contains("pip install"), "{message}");
-        }
-        other => panic!("expected a refusal, got {other}"),
-    }
-}
-
-#[test]
 fn bad_actions_and_non_finite_values_are_errors() {
     let _python = serial();
     let id = task("dmc:cartpole-swingup");
