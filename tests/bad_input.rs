@@ -6,27 +6,9 @@
 
 mod common;
 
-use common::{tempdir, text};
-use std::collections::BTreeMap;
+use common::{snapshot, tempdir, text};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-
-/// Every file under `dir` with its bytes.
-fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut files = BTreeMap::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for entry in std::fs::read_dir(&d).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                stack.push(path);
-            } else {
-                files.insert(path.clone(), std::fs::read(&path).unwrap());
-            }
-        }
-    }
-    files
-}
 
 /// A finished-looking run directory of two evaluations, and a suite file.
 fn fixture(dir: &Path) -> (PathBuf, PathBuf) {

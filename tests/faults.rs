@@ -7,8 +7,7 @@
 
 mod common;
 
-use common::{tempdir, text};
-use std::collections::BTreeMap;
+use common::{snapshot, tempdir, text};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -161,23 +160,6 @@ fn sigkill_at_random_moments_loses_and_doubles_no_row() {
     }
     let total: usize = landed.iter().sum();
     assert!(total >= 10, "only {total} kills hit a running process (train, train, cell, cell, grid: {landed:?})");
-}
-
-/// Every file under `dir` with its bytes.
-fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut files = BTreeMap::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for entry in std::fs::read_dir(&d).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                stack.push(path);
-            } else {
-                files.insert(path.clone(), std::fs::read(&path).unwrap());
-            }
-        }
-    }
-    files
 }
 
 fn copy_dir(from: &Path, to: &Path) {
