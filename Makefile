@@ -49,8 +49,16 @@ smoke: setup
 	$(BIN) report runs/smoke --reps 500
 	$(BIN) check runs/smoke --baseline results/baselines/smoke
 
+# tests/slurm.rs needs a running Slurm: as root, a single-node one is started for the tests
+# (.ci/slurm-local.sh) and stopped after them, unless one was running already.
 test: setup
-	cargo test --release --workspace --all-targets
+	@started=0; \
+	if [ "$$(id -u)" = 0 ] && ! .ci/slurm-local.sh status >/dev/null 2>&1; then \
+		if .ci/slurm-local.sh up >/dev/null; then started=1; else echo "note: no Slurm for tests/slurm.rs"; fi; \
+	fi; \
+	cargo test --release --workspace --all-targets; rc=$$?; \
+	if [ $$started = 1 ]; then .ci/slurm-local.sh down >/dev/null; fi; \
+	exit $$rc
 
 lint: venv
 	cargo fmt --all --check

@@ -90,11 +90,15 @@ enum Command {
         #[command(flatten)]
         video: VideoArgs,
     },
-    /// Run every cell (task x algo x seed) of a suite file, each in its own process; finished
-    /// cells are skipped and partial ones resumed, so rerunning the same command continues.
+    /// Run every cell (task x algo x seed) of a suite file, each in its own process, or submit
+    /// them to Slurm as a job array; finished cells are skipped and partial ones resumed, so
+    /// rerunning the same command continues.
     Grid {
         suite: PathBuf,
-        /// Cells run at once (default: one per core).
+        /// local: processes on this machine; slurm: one job array, submitted with sbatch.
+        #[arg(long, value_enum, default_value_t = Executor::Local)]
+        executor: Executor,
+        /// Cells run at once (default: one per core; local only).
         #[arg(long, value_parser = positive::<usize>())]
         jobs: Option<usize>,
         /// Torch threads per cell (default: 1; see results/perf/README.md).
@@ -103,12 +107,8 @@ enum Command {
         /// Discard and rerun the cells whose config changed since their results were written.
         #[arg(long)]
         force: bool,
-        /// Print a Slurm job-array script for the unfinished cells instead of running them.
-        #[arg(long)]
-        slurm: bool,
-        /// Extra #SBATCH lines for --slurm, e.g. --sbatch=--partition=cpu --sbatch=--time=12:00:00.
-        #[arg(long, value_name = "OPTION", allow_hyphen_values = true)]
-        sbatch: Vec<String>,
+        #[command(flatten)]
+        slurm: SlurmArgs,
     },
     /// Run one cell of a suite: what `grid` runs per cell, and what a cluster array task runs.
     Cell {
@@ -169,6 +169,80 @@ enum Command {
         #[arg(long, default_value = "results/perf/perf.csv")]
         out: PathBuf,
     },
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+enum Executor {
+    Local,
+    Slurm,
+}
+
+/// What `grid --executor slurm` asks Slurm for.
+#[derive(clap::Args, Debug, Default)]
+struct SlurmArgs {
+    /// Write the job-array script under the suite's run root and print it; submit nothing.
+    #[arg(long)]
+    dry_run: bool,
+    /// The partition the tasks run in (default: the cluster's default partition).
+    #[arg(long)]
+    partition: Option<String>,
+    /// Each array task's time limit, as sbatch takes it (minutes, HH:MM:SS, D-HH:MM:SS, ...).
+    #[arg(long)]
+    time: Option<String>,
+    /// CPUs per array task, which are also the cell's torch threads (default: --threads-per-job, else 1).
+    #[arg(long, value_parser = positive::<usize>())]
+    cpus_per_task: Option<usize>,
+    /// GPUs per array task.
+    #[arg(long, value_parser = positive::<usize>())]
+    gpus_per_task: Option<usize>,
+    /// Memory per task's node, as sbatch takes it (e.g. 8G).
+    #[arg(long)]
+    mem: Option<String>,
+    /// The account the tasks are charged to.
+    #[arg(long)]
+    account: Option<String>,
+    /// At most this many array tasks at once.
+    #[arg(long, value_parser = positive::<usize>())]
+    array_parallelism: Option<usize>,
+    /// Seconds before the time limit at which a task stops, keeping its checkpoint, and requeues itself.
+    #[arg(long, value_name = "SECONDS", default_value_t = suite::grid::SlurmOptions::SIGNAL_BEFORE_S, value_parser = positive::<u64>())]
+    signal_before: u64,
+    /// A further sbatch option for every task, e.g. --sbatch-arg=--qos=long (repeatable).
+    #[arg(long = "sbatch-arg", value_name = "OPTION", allow_hyphen_values = true)]
+    sbatch_args: Vec<String>,
+}
+
+impl SlurmArgs {
+    /// The first Slurm option given, if any (they mean nothing to the local executor).
+    fn given(&self) -> Option<&'static str> {
+        let given = [
+            (self.dry_run, "--dry-run"),
+            (self.partition.is_some(), "--partition"),
+            (self.time.is_some(), "--time"),
+            (self.cpus_per_task.is_some(), "--cpus-per-task"),
+            (self.gpus_per_task.is_some(), "--gpus-per-task"),
+            (self.mem.is_some(), "--mem"),
+            (self.account.is_some(), "--account"),
+            (self.array_parallelism.is_some(), "--array-parallelism"),
+            (self.signal_before != suite::grid::SlurmOptions::SIGNAL_BEFORE_S, "--signal-before"),
+            (!self.sbatch_args.is_empty(), "--sbatch-arg"),
+        ];
+        given.into_iter().find_map(|(set, name)| set.then_some(name))
+    }
+
+    fn options(self, threads_per_job: Option<usize>, venv: Option<PathBuf>) -> suite::grid::SlurmOptions {
+        let mut opts = suite::grid::SlurmOptions::new(self.cpus_per_task.or(threads_per_job).unwrap_or(1));
+        opts.partition = self.partition;
+        opts.time = self.time;
+        opts.gpus_per_task = self.gpus_per_task;
+        opts.mem = self.mem;
+        opts.account = self.account;
+        opts.array_parallelism = self.array_parallelism;
+        opts.signal_before_s = self.signal_before;
+        opts.sbatch_args = self.sbatch_args;
+        opts.venv = venv;
+        opts
+    }
 }
 
 /// Evaluation videos (`train --video`).
@@ -268,6 +342,7 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(threads) = threads {
                 args.threads = threads;
             }
+            suite::run::signals::stop_on_signals()?;
             let started = Instant::now();
             let mean = suite::train(&args)?;
             println!(
@@ -286,19 +361,22 @@ fn run(cli: Cli) -> Result<()> {
             let opts = suite::perf::PerfOptions { tasks, precisions: precision, threads, device, reps, out };
             Ok(suite::perf::run(&opts)?)
         }
-        Command::Grid { suite, jobs, threads_per_job, force, slurm, sbatch } => {
+        Command::Grid { suite, executor, jobs, threads_per_job, force, slurm } => {
             let suite = suite::grid::Suite::load(&suite)?;
-            gym::python::init(cli.venv.as_deref())?;
-            let (default_jobs, default_threads) = suite::grid::GridOptions::default_split();
-            if slurm {
-                suite.validate()?;
-                let exe = std::env::current_exe().context("locating this executable")?;
-                print!(
-                    "{}",
-                    suite::grid::slurm_script(&suite, &exe, threads_per_job.unwrap_or(default_threads), &sbatch)?
-                );
-                return Ok(());
+            match (executor, slurm.given(), jobs) {
+                (Executor::Local, Some(option), _) => bail!("{option} is an option of --executor slurm"),
+                (Executor::Slurm, _, Some(_)) => {
+                    bail!("--jobs is for --executor local: under Slurm, --array-parallelism limits the tasks at once")
+                }
+                _ => {}
             }
+            gym::python::init(cli.venv.as_deref())?;
+            if executor == Executor::Slurm {
+                let dry_run = slurm.dry_run;
+                let opts = slurm.options(threads_per_job, cli.venv.clone());
+                return print_submission(&suite, suite::grid::submit(&suite, &opts, force, dry_run)?);
+            }
+            let (default_jobs, default_threads) = suite::grid::GridOptions::default_split();
             let opts = suite::grid::GridOptions {
                 jobs: jobs.unwrap_or(default_jobs),
                 threads_per_job: threads_per_job.unwrap_or(default_threads),
@@ -306,7 +384,7 @@ fn run(cli: Cli) -> Result<()> {
                 venv: cli.venv.clone(),
             };
             let summary = suite::grid::run(&suite, &opts)?;
-            println!("{}", suite::grid::status(&suite));
+            println!("{}", suite::grid::status(&suite)?);
             if summary.interrupted {
                 bail!("interrupted; rerun the same command to resume");
             }
@@ -320,12 +398,13 @@ fn run(cli: Cli) -> Result<()> {
         Command::Cell { suite, index, threads } => {
             let suite = suite::grid::Suite::load(&suite)?;
             gym::python::init(cli.venv.as_deref())?;
+            suite::run::signals::stop_on_signals()?;
             let mean = suite::grid::run_cell(&suite, index, threads)?;
             println!("cell {index}: final mean return {mean:.1}");
             Ok(())
         }
         Command::Status { suite } => {
-            print!("{}", suite::grid::status(&suite::grid::Suite::load(&suite)?));
+            print!("{}", suite::grid::status(&suite::grid::Suite::load(&suite)?)?);
             Ok(())
         }
         Command::Report { runs, out, reference, at, reps, seed } => {
@@ -357,6 +436,38 @@ fn run(cli: Cli) -> Result<()> {
             env_check(&task, seed, action_repeat)
         }
     }
+}
+
+/// What `grid --executor slurm` did, said for the user.
+fn print_submission(suite: &suite::grid::Suite, submitted: suite::grid::Submitted) -> Result<()> {
+    let cells = |cells: &[usize]| format!("{} cell(s) ({})", cells.len(), suite::grid::slurm::array_spec(cells));
+    match submitted {
+        suite::grid::Submitted::Nothing { done, queued } => {
+            println!("nothing to submit: {done} cell(s) done, {} still queued", queued.len());
+            for task in queued {
+                println!("  {task}");
+            }
+        }
+        suite::grid::Submitted::DryRun { script, cells: written } => {
+            print!("{}", std::fs::read_to_string(&script).with_context(|| format!("reading {}", script.display()))?);
+            eprintln!(
+                "wrote {} for {} (not submitted). Submit with the same command without --dry-run, so that \
+                 `status` and later submissions know the job; a job submitted by hand with sbatch is not tracked",
+                script.display(),
+                cells(&written)
+            );
+        }
+        suite::grid::Submitted::Queued { job_id, script, cells: submitted } => {
+            println!("submitted job {job_id}: {} of suite {}", cells(&submitted), suite.name);
+            println!("  script: {}", script.display());
+            println!(
+                "  logs:   {}",
+                suite::grid::slurm::slurm_dir(suite).join(format!("{job_id}_<cell>.log")).display()
+            );
+            println!("  follow: tdmpc-bench status {}", suite.path.display());
+        }
+    }
+    Ok(())
 }
 
 fn parse_family(name: &str) -> Result<Family> {

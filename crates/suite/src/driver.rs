@@ -9,7 +9,7 @@ use std::io::IsTerminal;
 use crate::algo;
 use crate::args::{TrainArgs, device_name};
 use crate::protocol;
-use crate::run::{self, Checkpoints, Lock, Manifest, Progress, RunDir};
+use crate::run::{self, Checkpoints, Lock, Manifest, Progress, RunDir, signals};
 use crate::{Result, SuiteError};
 
 /// Run (or resume) one training run, holding its directory's lock; returns the final
@@ -68,7 +68,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
             }
             (progress.eval_rows, progress.train_rows) = run.rows();
             progress.wall_s = run.wall_s();
-            checkpoints.save(&progress, |dir| algo.save(dir))?;
+            signals::checkpoint(env_step, || checkpoints.save(&progress, |dir| algo.save(dir)))?;
             algo.reseed(protocol::rng_seed(args.seed, progress.evals_done))?;
         }
         let next_eval = (progress.evals_done * args.eval_every).div_ceil(repeat);
@@ -76,9 +76,11 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
         bar.set_position(progress.agent_step * repeat);
     };
     bar.finish();
-    run.finish(&mut manifest)?;
-    checkpoints.remove();
-    Ok(final_return)
+    signals::finishing(|| {
+        run.finish(&mut manifest)?;
+        checkpoints.remove();
+        Ok(final_return)
+    })
 }
 
 /// The manifest's record of what an episode is: the env factory's description, with the

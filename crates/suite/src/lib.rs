@@ -76,8 +76,24 @@ pub enum SuiteError {
     Suite { at: String, message: String },
     #[error("{}: no cell {index}: the suite has {count} cells (0-{})", suite.display(), count.saturating_sub(1))]
     NoCell { suite: PathBuf, index: usize, count: usize },
-    #[error("{}: every cell is done", suite.display())]
-    NothingToRun { suite: PathBuf },
+    #[error(
+        "{program} is not on PATH: this machine has no Slurm client. Submit from the cluster's login node, \
+         install Slurm's client commands (Debian/Ubuntu: apt-get install slurm-client), or only write the \
+         script with --dry-run"
+    )]
+    SlurmMissing { program: &'static str },
+    #[error("`{command}` failed: {message}{}", if hint.is_empty() { String::new() } else { format!(" ({hint})") })]
+    SlurmRefused { command: String, message: String, hint: &'static str },
+    #[error(
+        "cannot tell which cells are still queued ({why}): submitting now could run a cell twice; try again once Slurm answers"
+    )]
+    SlurmUnknown { why: String },
+    #[error("cells with new config are still queued or running: {cells}. scancel them first, then --force")]
+    StillQueued { cells: String },
+    #[error(
+        "submitted job {job_id}, but could not record it ({why}): `status` will not show it; scancel {job_id} and submit again, or let it run"
+    )]
+    SlurmUnrecorded { job_id: String, why: String },
     #[error(
         "{}: the config of {count} cell(s) changed since their results were written ({cells}); rerun with --force to discard those results and start them again",
         suite.display()

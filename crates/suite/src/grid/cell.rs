@@ -1,8 +1,8 @@
 //! One cell of a grid: where it stands (read from its run directory), running it in this
-//! process, and the status table of a suite's cells.
+//! process, and refusing the results of another config.
 
 use crate::grid::suite_file::{Cell, Suite};
-use crate::run;
+use crate::run::{self, Manifest};
 use crate::{Result, SuiteError};
 
 /// Where a cell stands, read from its run directory.
@@ -59,34 +59,40 @@ pub fn run_cell(suite: &Suite, index: usize, threads: usize) -> Result<f64> {
             return Err(SuiteError::Orphaned);
         }
     }
+    // A resumed cell keeps the thread count it started with (resume = uninterrupted).
+    let threads = Manifest::read(&cell.dir)?.map_or(threads, |m| m.threads);
     crate::driver::train(&cell.train_args(suite, threads))
 }
 
-/// `tdmpc-bench status`: one line per cell.
-pub fn status(suite: &Suite) -> String {
-    let mut text = format!(
-        "{:>4}  {:<32} {:<6} {:>4}  {:<8} {:>15}  {}\n",
-        "cell", "task", "algo", "seed", "state", "env steps", "last"
-    );
+/// The cells whose run directory was written by another config.
+pub fn stale_cells(suite: &Suite) -> Result<Vec<Cell>> {
+    let mut stale = Vec::new();
     for cell in suite.cells() {
-        let state = CellState::of(&cell);
-        let (steps, last) = match &state {
-            CellState::Done { final_return } => {
-                (suite.env_steps, final_return.map(|r| format!("final return {r:.1}")).unwrap_or_default())
-            }
-            CellState::Partial { env_step } => (*env_step, String::new()),
-            CellState::Failed { error } => (run::latest_env_step(&cell.dir).unwrap_or(0), error.clone()),
-            CellState::Pending => (0, String::new()),
-        };
-        text += &format!(
-            "{:>4}  {:<32} {:<6} {:>4}  {:<8} {:>15}  {last}\n",
-            cell.index,
-            cell.task.to_string(),
-            cell.algo.name(),
-            cell.seed,
-            state.name(),
-            format!("{steps}/{}", suite.env_steps)
-        );
+        if let Some(manifest) = Manifest::read(&cell.dir)?
+            && manifest.config_hash != cell.config_hash(suite)?
+        {
+            stale.push(cell);
+        }
     }
-    text
+    Ok(stale)
+}
+
+/// Refuse the `stale` cells before anything runs, or with `force` delete them, to be run
+/// again from scratch.
+pub fn discard_stale(suite: &Suite, stale: &[Cell], force: bool) -> Result<()> {
+    if !stale.is_empty() && !force {
+        return Err(SuiteError::Stale {
+            suite: suite.path.clone(),
+            count: stale.len(),
+            cells: stale.iter().map(Cell::label).collect::<Vec<_>>().join("; "),
+        });
+    }
+    for cell in stale {
+        std::fs::remove_dir_all(&cell.dir).map_err(|error| SuiteError::Io {
+            op: "removing",
+            path: cell.dir.clone(),
+            error,
+        })?;
+    }
+    Ok(())
 }

@@ -10,9 +10,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use crate::grid::cell::CellState;
+use crate::grid::cell::{CellState, discard_stale, stale_cells};
 use crate::grid::suite_file::{Cell, Suite};
-use crate::run::{self, Manifest};
+use crate::run::{self, signals};
 use crate::{Result, SuiteError};
 
 /// How the grid runs.
@@ -52,22 +52,8 @@ struct Running {
 /// `<this executable> cell SUITE --index I --threads K`.
 pub fn run(suite: &Suite, opts: &GridOptions) -> Result<GridSummary> {
     suite.validate()?;
+    discard_stale(suite, &stale_cells(suite)?, opts.force)?;
     let cells = suite.cells();
-    let stale = stale_cells(suite, &cells)?;
-    if !stale.is_empty() && !opts.force {
-        return Err(SuiteError::Stale {
-            suite: suite.path.clone(),
-            count: stale.len(),
-            cells: stale.iter().map(Cell::label).collect::<Vec<_>>().join("; "),
-        });
-    }
-    for cell in &stale {
-        std::fs::remove_dir_all(&cell.dir).map_err(|source| SuiteError::Io {
-            op: "removing",
-            path: cell.dir.clone(),
-            error: source,
-        })?;
-    }
 
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -122,6 +108,10 @@ pub fn run(suite: &Suite, opts: &GridOptions) -> Result<GridSummary> {
                         display.line(&format!("done  {}", r.cell.label()));
                         display.finished(suite.env_steps);
                         summary.done.push(r.cell.label());
+                    } else if status.code() == Some(signals::EXIT_RESUMABLE) {
+                        // Stopped by a signal of its own (Ctrl-C reaches the whole process group).
+                        display.line(&format!("stop  {}: resumable from its checkpoint", r.cell.label()));
+                        summary.interrupted = true;
                     } else {
                         let error = failure(&r.cell, &status.to_string());
                         let _ = std::fs::write(r.cell.failed_path(), &error);
@@ -143,19 +133,6 @@ pub fn run(suite: &Suite, opts: &GridOptions) -> Result<GridSummary> {
     Ok(summary)
 }
 
-/// Cells whose run directory was written by a different config.
-fn stale_cells(suite: &Suite, cells: &[Cell]) -> Result<Vec<Cell>> {
-    let mut stale = Vec::new();
-    for cell in cells {
-        if let Some(manifest) = Manifest::read(&cell.dir)?
-            && manifest.config_hash != cell.config_hash(suite)?
-        {
-            stale.push(cell.clone());
-        }
-    }
-    Ok(stale)
-}
-
 fn spawn(exe: &Path, suite: &Suite, cell: &Cell, opts: &GridOptions) -> Result<Child> {
     fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SuiteError + '_ {
         move |source| SuiteError::Io { op: "creating", path: path.to_path_buf(), error: source }
@@ -165,10 +142,9 @@ fn spawn(exe: &Path, suite: &Suite, cell: &Cell, opts: &GridOptions) -> Result<C
     let log =
         std::fs::OpenOptions::new().create(true).append(true).open(cell.log_path()).map_err(io(&cell.log_path()))?;
     let err = log.try_clone().map_err(io(&cell.log_path()))?;
-    // A resumed cell keeps the thread count it started with (resume = uninterrupted).
-    let threads = Manifest::read(&cell.dir).ok().flatten().map_or(opts.threads_per_job, |m| m.threads);
     let mut command = Command::new(exe);
-    command.arg("cell").arg(&suite.path).args(["--index", &cell.index.to_string(), "--threads", &threads.to_string()]);
+    let threads = opts.threads_per_job.to_string();
+    command.arg("cell").arg(&suite.path).args(["--index", &cell.index.to_string(), "--threads", &threads]);
     if let Some(venv) = &opts.venv {
         command.arg("--venv").arg(venv);
     }

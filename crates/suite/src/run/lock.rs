@@ -29,7 +29,12 @@ impl Lock {
         })?;
         // SAFETY: flock on a file descriptor this function owns; released when the file is closed.
         if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
-            return Err(SuiteError::Busy { dir: dir.into() });
+            let error = std::io::Error::last_os_error();
+            if error.kind() == std::io::ErrorKind::WouldBlock {
+                return Err(SuiteError::Busy { dir: dir.into() });
+            }
+            // e.g. ENOSYS or ENOLCK: a network filesystem mounted without locks.
+            return Err(SuiteError::Io { op: "locking (flock; the filesystem must support it)", path, error });
         }
         Ok(Lock { _file: file })
     }

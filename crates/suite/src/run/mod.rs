@@ -1,12 +1,14 @@
 //! The result schema of one run directory (docs/architecture.md, "The result schema"):
 //! `manifest.json` ([`Manifest`]), `eval.csv` and `train.csv` ([`EvalRow`], [`TrainRow`]),
-//! `checkpoint/` for resume ([`Checkpoints`]), and `done` once finished.
+//! `checkpoint/` for resume ([`Checkpoints`]), and `done` once finished; a run stopped by a
+//! signal keeps its checkpoint whole ([`signals`]).
 //! Rows are appended and flushed one at a time; whole files are written then renamed.
 
 mod checkpoint;
 mod lock;
 mod manifest;
 mod rows;
+pub mod signals;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
