@@ -18,6 +18,24 @@ use gym::{Env, Family, Space, TaskId};
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+unsafe extern "C" {
+    /// mimalloc's run-time options (mimalloc.h); linked in with the allocator.
+    fn mi_option_set(option: std::ffi::c_int, value: std::ffi::c_long);
+}
+
+/// mimalloc hands freed pages back to the OS a while after a free (purge_delay, 1000 ms in
+/// the mimalloc 3 that libmimalloc-sys builds), and libtorch faults them in again on a later
+/// step: in `perf record` of the update the kernel took 11.6% of the time.
+/// Never purging keeps them (the process holds its peak heap); results/perf/README.md has
+/// the A/B. An explicit MIMALLOC_PURGE_DELAY in the environment still decides.
+fn keep_freed_pages() {
+    const MI_OPTION_PURGE_DELAY: std::ffi::c_int = 15; // its place in mimalloc 3's mi_option_e
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets one integer option of the allocator; any value is valid for it.
+        unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    }
+}
+
 #[derive(Parser, Debug)]
 #[command(name = "tdmpc-bench", version, about = "TD-MPC and SAC benchmarks on Gymnasium, DMControl and Meta-World")]
 struct Cli {
@@ -291,6 +309,7 @@ fn parse_key_value(text: &str) -> Result<(String, String), String> {
 }
 
 fn main() -> std::process::ExitCode {
+    keep_freed_pages();
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
