@@ -182,7 +182,7 @@ enum Command {
         /// cpu, cuda or cuda:N.
         #[arg(long, default_value = "cpu")]
         device: String,
-        /// Where perf.csv goes; eval.csv (batched evaluation) and replay.csv (replay bytes per
+        /// Where perf.csv goes; batched_eval.csv (batched evaluation) and replay.csv (replay bytes per
         /// step) go beside it.
         #[arg(long, default_value = "results/perf/perf.csv")]
         out: PathBuf,

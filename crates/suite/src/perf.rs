@@ -23,7 +23,8 @@ pub struct PerfOptions {
     pub device: Device,
     /// Timed repetitions per measurement (the median is reported).
     pub reps: usize,
-    /// perf.csv; eval.csv (batched evaluation) and replay.csv (replay bytes per step) go beside it.
+    /// perf.csv; batched_eval.csv (batched evaluation) and replay.csv (replay bytes per step) go
+    /// beside it (not eval.csv, the name of a run's evaluations, which `report` reads).
     pub out: PathBuf,
 }
 
@@ -62,7 +63,7 @@ pub fn run(opts: &PerfOptions) -> Result<()> {
         rows.iter().fold(format!("{header}\n"), |text, row| text + &line(row) + "\n")
     };
     write_atomic(&opts.out, table(HEADER, PerfRow::csv).as_bytes())?;
-    write_atomic(&opts.out.with_file_name("eval.csv"), table(EVAL_HEADER, PerfRow::eval_csv).as_bytes())?;
+    write_atomic(&opts.out.with_file_name("batched_eval.csv"), table(EVAL_HEADER, PerfRow::eval_csv).as_bytes())?;
     write_atomic(&opts.out.with_file_name("replay.csv"), replay.as_bytes())
 }
 
