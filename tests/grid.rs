@@ -188,6 +188,14 @@ fn bad_suite_files_fail_before_any_cell_starts() {
         (good.replace("gym:Pendulum-v1", "gym:Pendulum-v7"), "Pendulum-v1"),
         (good.replace(r#"algos = ["tdmpc"]"#, r#"algos = ["tdmcp"]"#), "bad.toml:3:"),
         (good.replace("iterations = 2", "iteratons = 2"), "iterations"),
+        // A GPU that this machine lacks is refused before any cell starts; a typo at its line.
+        (good.replace("iterations = 2", "iterations = 2\ndevice = \"cuda\""), "CUDA device(s) on this machine"),
+        (good.replace("iterations = 2", "iterations = 2\ndevice = \"gpu\""), "use cpu, cuda or cuda:N"),
+        (
+            good.replace(r#"algos = ["tdmpc"]"#, r#"algos = ["tdmpc", "sac"]"#)
+                .replace("learning_starts = 200", "learning_starts = 200\ndevice = \"cuda\""),
+            "SAC baselines run SB3 on the CPU",
+        ),
         (
             good.replace(r#"algos = ["tdmpc"]"#, r#"algos = ["tdmpc", "sac"]"#)
                 .replace("learning_starts", "learning_start"),

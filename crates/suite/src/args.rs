@@ -102,22 +102,33 @@ impl TrainArgs {
 
 /// `cpu`, `cuda` or `cuda:N`, checked against what libtorch sees.
 pub fn parse_device(text: &str) -> Result<tch::Device> {
-    let device = match text.trim() {
-        "cpu" => return Ok(tch::Device::Cpu),
-        "cuda" => tch::Device::Cuda(0),
+    check_device(device_from_name(text)?)
+}
+
+/// `cpu`, `cuda` or `cuda:N` as a device, not yet checked against this machine (a suite is
+/// read on a login node, which may have no GPU).
+pub fn device_from_name(text: &str) -> Result<tch::Device> {
+    match text.trim() {
+        "cpu" => Ok(tch::Device::Cpu),
+        "cuda" => Ok(tch::Device::Cuda(0)),
         other => match other.strip_prefix("cuda:").and_then(|n| n.parse().ok()) {
-            Some(n) => tch::Device::Cuda(n),
-            None => return Err(SuiteError::Device(format!("--device {other:?}: use cpu, cuda or cuda:N"))),
+            Some(n) => Ok(tch::Device::Cuda(n)),
+            None => Err(SuiteError::Device(format!("device {other:?}: use cpu, cuda or cuda:N"))),
         },
-    };
-    let count = tch::Cuda::device_count();
-    match device {
-        tch::Device::Cuda(n) if (n as i64) < count => Ok(device),
-        _ => Err(SuiteError::Device(format!(
-            "--device {text}: libtorch sees {count} CUDA device(s) on this machine; use --device cpu{}",
-            if count > 0 { format!(" or cuda:0..cuda:{}", count - 1) } else { String::new() }
-        ))),
     }
+}
+
+/// `device`, if libtorch sees it on this machine.
+pub fn check_device(device: tch::Device) -> Result<tch::Device> {
+    let tch::Device::Cuda(n) = device else { return Ok(device) };
+    let count = tch::Cuda::device_count();
+    if (n as i64) < count {
+        return Ok(device);
+    }
+    Err(SuiteError::Device(format!(
+        "device cuda:{n}: libtorch sees {count} CUDA device(s) on this machine; use cpu{}",
+        if count > 0 { format!(" or cuda:0..cuda:{}", count - 1) } else { String::new() }
+    )))
 }
 
 pub fn device_name(device: tch::Device) -> String {

@@ -15,6 +15,7 @@ use crate::{Result, SuiteError};
 /// Run (or resume) one training run, holding its directory's lock; returns the final
 /// evaluation's mean return.
 pub fn train(args: &TrainArgs) -> Result<f64> {
+    crate::args::check_device(args.device)?; // a suite's cell names its device unchecked
     algo::config(args)?; // bad overrides are refused before the directory is touched
     let _lock = Lock::acquire(&args.out)?;
     let mut algo = algo::build(args, protocol::rng_seed(args.seed, 0))?;

@@ -61,6 +61,11 @@ fn domain(args: &TrainArgs) -> &str {
 /// SB3's hyperparameters as resolved from it and the overrides, and the action repeat;
 /// checks the overrides against SAC's signature.
 pub fn config(args: &TrainArgs) -> Result<Map<String, Value>> {
+    if args.device != tch::Device::Cpu {
+        return Err(SuiteError::Device(
+            "the SAC baselines run SB3 on the CPU: drop --device (in a suite, the device key of its sac cells)".into(),
+        ));
+    }
     let (repeat, sb3) = split_overrides(args)?;
     let agent_steps = args.env_steps / repeat as u64;
     let params: Vec<(String, String)> = Python::attach(|py| {
@@ -142,9 +147,6 @@ pub struct Sac {
 
 impl Sac {
     pub fn new(args: &TrainArgs, seed: i64) -> Result<Self> {
-        if args.device != tch::Device::Cpu {
-            return Err(SuiteError::Device("the SAC baselines run SB3 on the CPU; drop --device".into()));
-        }
         let config = config(args)?;
         let (repeat, sb3) = split_overrides(args)?;
         let env = gym::make(&args.task, args.seed, Some(repeat))?;

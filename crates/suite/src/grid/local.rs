@@ -54,6 +54,12 @@ pub fn run(suite: &Suite, opts: &GridOptions) -> Result<GridSummary> {
     suite.validate()?;
     discard_stale(suite, &stale_cells(suite)?, opts.force)?;
     let cells = suite.cells();
+    for cell in &cells {
+        crate::args::check_device(cell.train_args(suite, 1).device).map_err(|e| SuiteError::Suite {
+            at: suite.path.display().to_string(),
+            message: format!("{}: {e}", cell.label()),
+        })?;
+    }
 
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {

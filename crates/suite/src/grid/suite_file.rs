@@ -9,7 +9,7 @@ use serde::Deserialize;
 use toml::Spanned;
 
 use crate::algo;
-use crate::args::{Algo, TrainArgs};
+use crate::args::{Algo, TrainArgs, device_from_name};
 use crate::protocol::{EVAL_EPISODES, EVAL_EVERY_ENV_STEPS};
 use crate::{Result, SuiteError};
 
@@ -43,6 +43,10 @@ struct SuiteFile {
 }
 
 type Overrides = BTreeMap<Spanned<String>, Spanned<toml::Value>>;
+
+/// The override key that is not a config key but where the cell runs: `cpu`, `cuda` or
+/// `cuda:N` (TD-MPC's networks; SAC runs on the CPU), e.g. `[algo.tdmpc] device = "cuda"`.
+const DEVICE: &str = "device";
 
 /// One `key = value` override, with where it was written ("file:line:column").
 #[derive(Debug, Clone)]
@@ -160,6 +164,12 @@ impl Suite {
                 }
             }
         }
+        for list in overrides.values() {
+            for o in list.iter().filter(|o| o.key == DEVICE) {
+                device_from_name(&o.value)
+                    .map_err(|e| SuiteError::Suite { at: o.at.clone(), message: e.to_string() })?;
+            }
+        }
         let out = PathBuf::from(file.out.unwrap_or_else(|| format!("runs/{}", file.name)));
         let video = match (file.video, file.video_size, file.video_fps) {
             (true, size, fps) => Some(gym::VideoSpec::new(size.as_deref(), fps).map_err(|e| whole(e.to_string()))?),
@@ -229,7 +239,13 @@ impl Cell {
         args.eval_every = suite.eval_every;
         args.eval_episodes = suite.eval_episodes;
         args.eval_envs = suite.eval_episodes;
-        args.overrides = self.overrides.iter().map(|o| (o.key.clone(), o.value.clone())).collect();
+        for o in &self.overrides {
+            match o.key.as_str() {
+                // checked when the suite was loaded
+                DEVICE => args.device = device_from_name(&o.value).unwrap_or(tch::Device::Cpu),
+                _ => args.overrides.push((o.key.clone(), o.value.clone())),
+            }
+        }
         args.threads = threads;
         args.video = suite.video;
         args
@@ -312,6 +328,20 @@ horizon = 2
             .unwrap_err()
             .to_string();
         assert!(stray.contains("not in tasks"), "{stray}");
+    }
+
+    #[test]
+    fn a_device_override_places_the_cells_and_is_not_a_config_key() {
+        let on_gpu = GOOD.replace("[algo.tdmpc]\n", "[algo.tdmpc]\ndevice = \"cuda:1\"\n");
+        let suite = Suite::load(&write("device", &on_gpu)).unwrap();
+        for cell in suite.cells() {
+            let args = cell.train_args(&suite, 1);
+            let expected = if cell.algo == Algo::Tdmpc { tch::Device::Cuda(1) } else { tch::Device::Cpu };
+            assert_eq!(args.device, expected, "{}", cell.label());
+            assert!(args.overrides.iter().all(|(k, _)| k != "device"));
+        }
+        let bad = Suite::load(&write("device-bad", &on_gpu.replace("cuda:1", "gpu"))).unwrap_err().to_string();
+        assert!(bad.contains(":9:") && bad.contains("use cpu, cuda or cuda:N"), "{bad}");
     }
 
     #[test]
