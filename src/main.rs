@@ -197,6 +197,7 @@ enum Executor {
 
 /// What `grid --executor slurm` asks Slurm for.
 #[derive(clap::Args, Debug, Default)]
+#[command(next_help_heading = "With --executor slurm")]
 struct SlurmArgs {
     /// Write the job-array script under the suite's run root and print it; submit nothing.
     #[arg(long)]
