@@ -188,6 +188,46 @@ fn killed_after_a_checkpoint(algo: &str, out: &Path) -> String {
     progress["evals_done"].to_string()
 }
 
+/// What Slurm sends (its time-limit warning, USR1; a preemption or requeue, TERM) and Ctrl-C:
+/// each stops a run at once as resumable (exit 75) once it holds a checkpoint, or with
+/// status 1 before it has one, and the resumed run writes an uninterrupted run's rows.
+#[test]
+fn a_stopping_signal_ends_a_run_resumably_and_the_resume_loses_nothing() {
+    let dir = tempdir("faults", "signals");
+    let reference = dir.join("reference");
+    let out = train("tdmpc", TASK, &reference).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    for signal in ["USR1", "TERM", "INT"] {
+        let run = dir.join(signal);
+        let child = train("tdmpc", TASK, &run).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+        let progress = run.join("checkpoint/progress.json");
+        let start = Instant::now();
+        while !std::fs::read_to_string(&progress).is_ok_and(|p| p.contains("\"evals_done\": 2")) {
+            assert!(start.elapsed() < Duration::from_secs(300), "{signal}: no checkpoint appeared");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let sent = Command::new("kill").args([&format!("-{signal}"), &child.id().to_string()]).status().unwrap();
+        assert!(sent.success());
+        let stopped = child.wait_with_output().unwrap();
+        assert_eq!(stopped.status.code(), Some(75), "{signal}: {}", text(&stopped));
+        assert!(text(&stopped).contains(&format!("stopped by SIG{signal}: rerun the same command to resume")));
+        let resumed = train("tdmpc", TASK, &run).output().unwrap();
+        assert!(resumed.status.success(), "{}", text(&resumed));
+        assert_same_rows(&run, &reference, &format!("stopped by SIG{signal}"));
+    }
+    // Before its first checkpoint a stop keeps nothing that a resume would continue from.
+    let early = dir.join("early");
+    let child = train("tdmpc", TASK, &early).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let manifest = early.join("manifest.json");
+    while !manifest.exists() {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Command::new("kill").args(["-USR1", &child.id().to_string()]).status().unwrap();
+    let stopped = child.wait_with_output().unwrap();
+    assert_eq!(stopped.status.code(), Some(1), "{}", text(&stopped));
+    assert!(text(&stopped).contains("before this process saved a checkpoint"), "{}", text(&stopped));
+}
+
 type Damage = Box<dyn Fn(&Path)>;
 
 #[test]
