@@ -162,7 +162,7 @@ fn the_shipped_published_curves_join_the_report_beside_their_own_algorithm() {
     };
     // Step 0 of results/published/tdmpc/results/cartpole-swingup.csv (5 seeds: 89, 94, 83, 104,
     // 102) and of results/published/tdmpc2/results/sac/cartpole-swingup.csv (1.3, 2.7, 6.1).
-    let tdmpc = "| 94.4 (5; nicklashansen/tdmpc (nicklashansen/tdmpc, action repeat 8)) |";
+    let tdmpc = "| 94.4 (5; nicklashansen/tdmpc, action repeat 8) |";
     assert!(row("dmc:cartpole-swingup", "tdmpc").ends_with(tdmpc), "{summary}");
     let sac = "| 3.4 (3; nicklashansen/tdmpc2 (denisyarats/pytorch_sac, action repeat 2)) |";
     assert!(row("dmc:cartpole-swingup", "sac").ends_with(sac), "{summary}");

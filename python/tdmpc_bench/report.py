@@ -305,7 +305,10 @@ def _published_label(entry):
 def _provenance(entry):
     """Where a published curve comes from and, where known, how it was made."""
     made_with = entry.get("made_with")
-    return f"{entry['source']} ({made_with})" if made_with else entry["source"]
+    if not made_with:
+        return entry["source"]
+    # "nicklashansen/tdmpc (nicklashansen/tdmpc, action repeat 8)" says its source once
+    return made_with if made_with.startswith(entry["source"]) else f"{entry['source']} ({made_with})"
 
 
 def _label_task_axes(ax, task):
@@ -315,14 +318,22 @@ def _label_task_axes(ax, task):
     ax.set_ylabel("success rate" if task.startswith("mw:") else "episode return")
     ax.xaxis.set_major_formatter(STEPS)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, frameon=False)
 
 
 def _finish_task_grid(fig, axes, used, title):
-    """Blank the panels past the last task and title the figure."""
+    """Blank the panels past the last task, title the figure, and put one legend under the
+    panels: they share their curves, and a legend in each would cover them."""
     for ax in list(axes.flat)[used:]:
         ax.axis("off")
     fig.suptitle(title)
+    labelled = {}
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            labelled.setdefault(label, handle)
+    if labelled:
+        fig.tight_layout()
+        fig.legend(list(labelled.values()), list(labelled), loc="upper center", bbox_to_anchor=(0.5, 0.0),
+                   ncol=min(2, len(labelled)), frameon=False, fontsize=8)
 
 
 def _seed_curves(runs, published, suite, tasks, cols, rows_n, out):
@@ -388,10 +399,11 @@ def _performance_profile(runs, suite, reps, seed, out):
 
 
 def _save(fig, out, stem):
-    fig.tight_layout()
+    if not fig.legends:  # a figure legend was placed below panels already laid out
+        fig.tight_layout()
     paths = [os.path.join(out, f"{stem}.{ext}") for ext in ("png", "pdf")]
     for path in paths:
-        fig.savefig(path, dpi=150)
+        fig.savefig(path, dpi=150, bbox_inches="tight")
     plt.close(fig)
     return paths
 
