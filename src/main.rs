@@ -96,7 +96,8 @@ enum Command {
         /// Override a config key, e.g. --set horizon=3 (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_key_value)]
         set: Vec<(String, String)>,
-        /// Torch threads (default: all cores).
+        /// Torch threads (default: one per core that other processes leave idle; a resumed
+        /// run keeps its own).
         #[arg(long, value_parser = positive::<usize>())]
         threads: Option<usize>,
         /// The suite name written into the CSV rows.
@@ -359,9 +360,10 @@ fn run(cli: Cli) -> Result<()> {
             args.suite = suite;
             args.device = suite::args::parse_device(&device)?;
             args.video = video.spec()?;
-            if let Some(threads) = threads {
-                args.threads = threads;
-            }
+            args.threads = match threads {
+                Some(threads) => threads,
+                None => suite::threads::for_run(&args.out)?,
+            };
             suite::run::signals::stop_on_signals()?;
             let started = Instant::now();
             let mean = suite::train(&args)?;

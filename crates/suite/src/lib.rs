@@ -1,7 +1,7 @@
 //! Everything between a task and a results directory, layered from the bottom up: the run
 //! schema ([`run`]), the evaluation protocol ([`protocol`]), what a run is ([`args`]), the
 //! algorithms behind one trait ([`algo`]), the one training loop over them ([`driver`]),
-//! grids of runs ([`grid`]), and
+//! grids of runs ([`grid`]), the threads a run gets ([`threads`]), and
 //! what reads finished runs ([`report`], [`perf`]). docs/architecture.md draws the whole.
 
 pub mod algo;
@@ -12,6 +12,7 @@ pub mod perf;
 pub mod protocol;
 pub mod report;
 pub mod run;
+pub mod threads;
 
 pub use args::{Algo, TrainArgs};
 pub use driver::train;
