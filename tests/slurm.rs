@@ -226,6 +226,8 @@ fn a_failed_task_shows_its_exit_code_and_log_and_is_submitted_again() {
     let status = text(&bench(&["status"], &path));
     assert!(status.contains(&format!("{job}_0 COMPLETED")), "{status}");
     assert!(status.contains(&format!("{job}_1 FAILED exit 1")), "{status}");
+    let failed = status.lines().find(|l| l.trim_start().starts_with("1 ")).unwrap();
+    assert!(failed.contains(" failed ") && failed.contains("Box2D"), "the cell records its error: {status}");
     assert!(status.contains(&format!("cell 1: Slurm task {job}_1 FAILED, exit code 1:0")), "{status}");
     assert!(status.contains("    error: ") && status.contains("Box2D"), "the log's tail: {status}");
     // A resubmission runs what is left: the failed cell.

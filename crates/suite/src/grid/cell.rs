@@ -49,7 +49,8 @@ pub fn run_cell(suite: &Suite, index: usize, threads: usize) -> Result<f64> {
     let cells = suite.cells();
     let cell =
         cells.get(index).ok_or_else(|| SuiteError::NoCell { suite: suite.path.clone(), index, count: cells.len() })?;
-    if let Some(supervisor) = std::env::var("TDMPC_BENCH_SUPERVISOR").ok().and_then(|p| p.parse::<i32>().ok()) {
+    let supervisor = std::env::var("TDMPC_BENCH_SUPERVISOR").ok().and_then(|p| p.parse::<i32>().ok());
+    if let Some(supervisor) = supervisor {
         // SAFETY: prctl and getppid only read or set this process's own attributes.
         let orphaned = unsafe {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
@@ -61,7 +62,20 @@ pub fn run_cell(suite: &Suite, index: usize, threads: usize) -> Result<f64> {
     }
     // A resumed cell keeps the thread count it started with (resume = uninterrupted).
     let threads = Manifest::read(&cell.dir)?.map_or(threads, |m| m.threads);
-    crate::driver::train(&cell.train_args(suite, threads))
+    if supervisor.is_some() {
+        return crate::driver::train(&cell.train_args(suite, threads));
+    }
+    // Under a local grid the supervisor records a failure; elsewhere (a Slurm task, by hand)
+    // the cell does, so that `status` shows it. A busy directory is another process's run.
+    let _ = std::fs::remove_file(cell.failed_path());
+    let result = crate::driver::train(&cell.train_args(suite, threads));
+    if let Err(e) = &result
+        && !matches!(e, SuiteError::Busy { .. })
+        && cell.dir.is_dir()
+    {
+        let _ = std::fs::write(cell.failed_path(), e.to_string());
+    }
+    result
 }
 
 /// The cells whose run directory was written by another config.
