@@ -1,6 +1,6 @@
 //! Criterion benches of the pieces an agent step is made of, at the default (reference)
-//! config on cartpole-swingup dimensions: the element-wise kernels against libtorch's (with
-//! and without gradients), one planning call (one env, and the ten of a batched evaluation) and one update.
+//! config on cartpole-swingup dimensions: the element-wise kernels against libtorch's (in
+//! planning and in the update), one planning call (one env, and the ten of a batched evaluation) and one update.
 //! `cargo bench -p tdmpc` (TDMPC_BENCH_THREADS sets libtorch's threads, default 1).
 //! The end-to-end numbers committed in results/perf come from `tdmpc-bench perf`.
 
@@ -45,19 +45,26 @@ fn elu(c: &mut Criterion) {
     group.finish();
 }
 
-/// ELU and tanh with their gradients over one update layer's activations (512 x 512, bf16):
-/// forward and backward through ours ([`kernels::with_gradient`]) against libtorch's.
-fn activations_with_gradient(c: &mut Criterion) {
+/// The update's element-wise work on one Q head's activations (H * B / 2 = 1280 rows of a
+/// 2-thread share x 512 units, bf16): ELU with its derivative, and LayerNorm + tanh forward and
+/// backward, ours against libtorch autograd's (the first update's path).
+fn update_kernels(c: &mut Criterion) {
     set_up_process();
-    let mut group = c.benchmark_group("with_gradient_bf16_512x512");
-    let x = Tensor::randn([512, 512], (Kind::BFloat16, Device::Cpu));
-    let upstream = Tensor::randn([512, 512], (Kind::BFloat16, Device::Cpu));
-    for (name, f) in [("elu", Activation::Elu), ("tanh", Activation::Tanh)] {
-        let ours = move |x: Tensor| kernels::with_gradient(f, x).expect("a contiguous bf16 CPU tensor");
-        let theirs = move |x: Tensor| if f == Activation::Elu { x.elu() } else { x.tanh() };
-        group.bench_function(format!("ours_{name}"), |b| b.iter(|| backward_through(&x, &upstream, &ours)));
-        group.bench_function(format!("libtorch_{name}"), |b| b.iter(|| backward_through(&x, &upstream, &theirs)));
-    }
+    let mut group = c.benchmark_group("update_bf16_1280x512");
+    let x = Tensor::randn([1280, 512], (Kind::BFloat16, Device::Cpu));
+    let upstream = Tensor::randn([1280, 512], (Kind::BFloat16, Device::Cpu));
+    let (gamma, beta) =
+        (Tensor::ones([512], (Kind::Float, Device::Cpu)), Tensor::zeros([512], (Kind::Float, Device::Cpu)));
+    group.bench_function("ours_elu_with_derivative", |b| b.iter(|| kernels::with_derivative(Activation::Elu, &x)));
+    group.bench_function("libtorch_elu_forward_backward", |b| b.iter(|| backward_through(&x, &upstream, &|x| x.elu())));
+    group.bench_function("ours_layer_norm_tanh_forward_backward", |b| {
+        b.iter(|| kernels::layer_norm_tanh(&x, &gamma, &beta).backward(&x, &gamma, &upstream))
+    });
+    let (gamma_bf16, beta_bf16) = (gamma.to_kind(Kind::BFloat16), beta.to_kind(Kind::BFloat16));
+    let theirs = |x: Tensor| x.layer_norm([512], Some(&gamma_bf16), Some(&beta_bf16), 1e-5, true).tanh();
+    group.bench_function("libtorch_layer_norm_tanh_forward_backward", |b| {
+        b.iter(|| backward_through(&x, &upstream, &theirs))
+    });
     group.finish();
 }
 
@@ -104,5 +111,5 @@ fn plan_and_update(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, elu, activations_with_gradient, plan_and_update);
+criterion_group!(benches, elu, update_kernels, plan_and_update);
 criterion_main!(benches);

@@ -5,10 +5,11 @@ use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
-use crate::model::{Policy, Told, mse_rows};
-use crate::parallel::{self, Rows};
+use crate::model::{Policy, Told};
+use crate::parallel;
 use crate::planner::{self, Learned, Plan, PlanParams, PlanState};
 use crate::replay::Replay;
+use crate::update::{self, ModelShare, Sequences};
 use crate::{Config, TdmpcError};
 
 /// The losses and gradient norm of one update, for train.csv.
@@ -38,9 +39,11 @@ pub struct TdMpc {
     /// and Config::update_precision, resolved for the device).
     plan_kind: Kind,
     update_kind: Kind,
-    /// A detached copy of TOLD and pi in `plan_kind`, made after the last update; None when
-    /// stale or when planning in f32 (planning then uses the live model).
-    planning_copy: Option<(Told, Policy)>,
+    /// Detached copies of TOLD and pi as they are now, in the kind named (casting every
+    /// weight costs about as much as a few layers' products), and of the target until its
+    /// next EMA step, in the update kind. None when stale.
+    copies: Option<(Kind, Told, Policy)>,
+    target_copy: Option<Told>,
 }
 
 impl TdMpc {
@@ -72,7 +75,8 @@ impl TdMpc {
             updates: 0,
             plan_kind,
             update_kind,
-            planning_copy: None,
+            copies: None,
+            target_copy: None,
         })
     }
 
@@ -80,13 +84,8 @@ impl TdMpc {
     /// training step `step` (agent steps); `explore` adds the planner's exploration noise.
     pub fn act(&mut self, obs: &Tensor, states: &mut [PlanState], step: usize, explore: bool) -> Plan {
         let _guard = tch::no_grad_guard();
-        if self.plan_kind != Kind::Float && self.planning_copy.is_none() {
-            self.planning_copy = Some((self.model.detached(self.plan_kind), self.policy.detached(self.plan_kind)));
-        }
-        let (model, policy) = match &self.planning_copy {
-            Some((model, policy)) => (model, policy),
-            None => (&self.model, &self.policy),
-        };
+        let current = take_copies(&mut self.copies, &self.model, &self.policy, self.plan_kind);
+        let (_, model, policy) = self.copies.insert(current);
         let z = model.encode(&obs.to_device(self.device).to_kind(self.plan_kind));
         let params = PlanParams::at_step(&self.cfg, step, explore);
         planner::plan(&Learned { model, policy, min_std: self.cfg.min_std }, &self.cfg, &z, states, params)
@@ -100,36 +99,32 @@ impl TdMpc {
     /// One gradient update of the model and the policy from a batch of replayed sequences.
     ///
     /// Each libtorch thread computes the losses of its share of the batch and their gradients
-    /// w.r.t. leaf copies of the weights ([`Told::leaves`]); the shares' gradients are summed
-    /// here in a fixed order, so the update does not depend on which thread finishes first.
+    /// ([`update`]); the shares' gradients are summed here in a fixed order, so the update does
+    /// not depend on which thread finishes first.
     pub fn update(&mut self, replay: &mut Replay) -> UpdateStats {
-        self.planning_copy = None;
         let kind = self.update_kind;
-        let batch = replay.sample(self.cfg.batch_size);
+        let sampled = replay.sample(self.cfg.batch_size);
         let to = |t: &Tensor| t.to_device(self.device);
         // Products run in the update kind; losses are taken in f32.
         let batch = Sequences {
-            obs: to(&batch.obs).to_kind(kind),
-            action: to(&batch.action).to_kind(kind),
-            reward: to(&batch.reward),
-            terminal: to(&batch.terminal),
-            weights: to(&batch.weights),
-            idxs: batch.idxs,
+            obs: to(&sampled.obs).to_kind(kind),
+            action: to(&sampled.action).to_kind(kind),
+            reward: to(&sampled.reward),
+            terminal: to(&sampled.terminal),
+            weights: to(&sampled.weights),
         };
         let (horizon, batch_size, action_dim) =
             (self.cfg.horizon as i64, self.cfg.batch_size as i64, self.policy.action_dim());
-        // Every weight cast to the update kind once, not once per use (in f32 an alias), as a
-        // leaf whose gradient the shares take; pi's serve the TD targets and its own loss.
-        let (model, policy) = (self.model.leaves(kind), self.policy.leaves(kind));
-        let target = self.target.detached(kind);
+        // Every weight cast to the update kind once, not once per use (in f32 an alias).
+        let (_, model, policy) = take_copies(&mut self.copies, &self.model, &self.policy, kind);
+        let target = self.target_copy.take().unwrap_or_else(|| self.target.detached(kind));
         // The policy noise of the TD targets, drawn here so that it does not depend on threads.
         let target_eps = Tensor::randn([horizon, batch_size, action_dim], (Kind::Float, self.device));
-        // SAFETY: model_loss reads the shared copies and the batch, and takes the gradients
-        // of its own loss (autograd.grad), so nothing shared is written. Grad mode is per
-        // thread: each share turns it on for itself.
+        // SAFETY: model_share reads the shared snapshots and the batch and writes only tensors
+        // of its own; each share turns grad mode off for itself (it is per thread).
         let shares = unsafe {
             parallel::split_rows(self.device, batch_size, |rows| {
-                tch::with_grad(|| self.model_loss(&model, &target, &policy, &batch, &target_eps, rows))
+                tch::no_grad(|| update::model_share(&self.cfg, &model, &target, &policy, &batch, &target_eps, rows))
             })
         };
         let grads = sum_in_order(shares.iter().map(|s| &s.grads));
@@ -138,18 +133,17 @@ impl TdMpc {
         let cat =
             |part: fn(&ModelShare) -> &Tensor, dim| Tensor::cat(&shares.iter().map(part).collect::<Vec<_>>(), dim);
         let priority = cat(|s| &s.priority, 0);
-        replay.update_priorities(&batch.idxs, &priority.clamp_max(1e4).to_device(Device::Cpu));
+        replay.update_priorities(&sampled.idxs, &priority.clamp_max(1e4).to_device(Device::Cpu));
 
         let frozen = self.model.detached(kind);
         let zs = cat(|s| &s.latents, 1);
         let pi = self.update_pi(&frozen, &policy, &zs);
-        if self.plan_kind == kind && kind != Kind::Float {
-            // The snapshot is exactly what the next planning call would cast: keep it.
-            self.planning_copy = Some((frozen, self.policy.detached(self.plan_kind)));
-        }
+        self.copies = Some((kind, frozen, self.policy.detached(kind)));
         self.updates += 1;
         if self.updates.is_multiple_of(self.cfg.update_freq) {
             self.ema_target();
+        } else {
+            self.target_copy = Some(target);
         }
         let mean = |part: fn(&ModelShare) -> &Tensor| cat(part, 0).mean(Kind::Float).double_value(&[]);
         UpdateStats {
@@ -161,95 +155,21 @@ impl TdMpc {
         }
     }
 
-    /// The model loss of batch rows `rows` (sequences of H + 1 observations) and its gradient
-    /// w.r.t. `model`'s leaves. The loss is this share's part of the batch mean, so the
-    /// shares' gradients sum to the whole batch's.
-    fn model_loss(
-        &self,
-        model: &Told,
-        target: &Told,
-        policy: &Policy,
-        batch: &Sequences,
-        target_eps: &Tensor,
-        rows: Rows,
-    ) -> ModelShare {
-        let cfg = &self.cfg;
-        let (horizon, len) = (cfg.horizon as i64, rows.len);
-        let (obs, action) = (rows.of(&batch.obs, 1), rows.of(&batch.action, 1));
-        let (reward, terminal) = (rows.of(&batch.reward, 1), rows.of(&batch.terminal, 1));
-        let float = |t: Tensor| t.to_kind(Kind::Float);
-        // The targets depend only on the observed sequence, so all H steps are computed in
-        // one batch: the latent targets from the target encoder, and the TD targets
-        // r_t + gamma * min Q_target(h(o_t+1), pi(h(o_t+1))), with no bootstrap through a true
-        // terminal state (truncations bootstrap).
-        let (target_zs, td_targets) = tch::no_grad(|| {
-            let next_obs = obs.narrow(0, 1, horizon).reshape([horizon * len, -1]);
-            let online_next = model.encode(&next_obs);
-            let eps = rows.of(target_eps, 1).reshape([horizon * len, -1]);
-            let next_q = float(target.min_q(&online_next, &policy.act(&online_next, cfg.min_std, &eps)));
-            let bootstrap: Tensor = (1.0 - &terminal) * cfg.discount;
-            let td: Tensor = &reward + bootstrap * next_q.reshape([horizon, len, 1]);
-            (float(target.encode(&next_obs)).reshape([horizon, len, -1]), td)
-        });
-
-        let mut z = model.encode(&obs.get(0));
-        let mut zs = vec![z.detach()];
-        let zeros = || Tensor::zeros([len, 1], (Kind::Float, self.device));
-        let (mut consistency, mut reward_loss, mut value_loss, mut priority) = (zeros(), zeros(), zeros(), zeros());
-        for t in 0..horizon {
-            let a = action.get(t);
-            let (q1, q2) = model.q(&z, &a);
-            let (q1, q2, td_target) = (float(q1), float(q2), td_targets.get(t));
-            let (next_z, reward_hat) = model.next(&z, &a);
-            z = next_z;
-            zs.push(z.detach());
-            let rho = cfg.rho.powi(t as i32);
-            consistency += mse_rows(&float(z.shallow_clone()), &target_zs.get(t)) * rho;
-            reward_loss += (float(reward_hat) - reward.get(t)).square() * rho;
-            value_loss += ((&q1 - &td_target).square() + (&q2 - &td_target).square()) * rho;
-            priority += ((&q1 - &td_target).abs() + (&q2 - &td_target).abs()) * rho;
-        }
-        let total = consistency.clamp_max(1e4) * cfg.consistency_coef
-            + reward_loss.clamp_max(1e4) * cfg.reward_coef
-            + value_loss.clamp_max(1e4) * cfg.value_coef;
-        // The batch mean, and the reference's 1/H gradient scale (a hook there; here the loss).
-        let weighted = (total.squeeze_dim(1) * rows.of(&batch.weights, 0)).sum(Kind::Float);
-        let loss = weighted / (rows.total * horizon) as f64;
-        ModelShare {
-            grads: Tensor::run_backward(&[loss], &model.parameters(), false, false),
-            latents: Tensor::stack(&zs, 0),
-            consistency: consistency.detach(),
-            reward: reward_loss.detach(),
-            value: value_loss.detach(),
-            priority: priority.detach(),
-        }
-    }
-
-    /// Policy loss: sum_t rho^t mean(-min Q(z_t, pi(z_t))) over the detached latents `zs`
-    /// [H + 1, B, latent]. Q comes from `frozen`, a detached snapshot of the updated model, so
-    /// only pi's optimiser steps (the reference's track_q_grad(False)); `policy` is pi as
-    /// leaves ([`Policy::leaves`]). Threads share the batch as in the model update.
+    /// One step of pi's optimiser on the policy loss over the latents `zs` [H + 1, B, latent]
+    /// ([`update::pi_share`]), Q from `frozen`, a snapshot of the updated model, so that only
+    /// pi's optimiser steps; `policy` is pi in the update kind. Threads share the batch as in
+    /// the model update.
     fn update_pi(&mut self, frozen: &Told, policy: &Policy, zs: &Tensor) -> f64 {
-        let cfg = &self.cfg;
         let (steps, batch) = (zs.size()[0], zs.size()[1]);
         let eps = Tensor::randn([steps, batch, policy.action_dim()], (Kind::Float, self.device));
-        let rho: Vec<f32> = (0..steps).map(|t| cfg.rho.powi(t as i32) as f32).collect();
-        let rho = Tensor::from_slice(&rho).to_device(self.device);
         // SAFETY: as in `update`: shared tensors are only read.
         let shares = unsafe {
             parallel::split_rows(self.device, batch, |rows| {
-                let len = rows.len;
-                tch::with_grad(|| {
-                    let z = rows.of(zs, 1).reshape([steps * len, -1]);
-                    let a = policy.act(&z, cfg.min_std, &rows.of(&eps, 1).reshape([steps * len, -1]));
-                    let q = frozen.min_q(&z, &a).to_kind(Kind::Float).reshape([steps, len]);
-                    let loss = -(q.sum_dim_intlist(1, false, Kind::Float) / batch as f64 * &rho).sum(Kind::Float);
-                    (Tensor::run_backward(&[&loss], &policy.parameters(), false, false), loss.double_value(&[]))
-                })
+                tch::no_grad(|| update::pi_share(&self.cfg, frozen, policy, zs, &eps, rows))
             })
         };
         let grads = sum_in_order(shares.iter().map(|(grads, _)| grads));
-        self.pi_opt.step(&grads, cfg.grad_clip_norm);
+        self.pi_opt.step(&grads, self.cfg.grad_clip_norm);
         shares.iter().map(|(_, loss)| loss).sum()
     }
 
@@ -285,7 +205,7 @@ impl TdMpc {
 
     /// Restore from [`TdMpc::state`].
     pub fn load_state(&mut self, lookup: &dyn Fn(&str) -> Option<Tensor>) -> Result<(), TdmpcError> {
-        self.planning_copy = None;
+        (self.copies, self.target_copy) = (None, None);
         let missing = |k: &str| TdmpcError::Checkpoint(format!("no entry {k}"));
         self.updates = lookup("updates").ok_or_else(|| missing("updates"))?.int64_value(&[0]) as usize;
         tch::no_grad(|| -> Result<(), TdmpcError> {
@@ -304,27 +224,15 @@ impl TdMpc {
     }
 }
 
-/// A replayed batch on the update's device: obs [H + 1, B, obs], action [H, B, A] in the
-/// update kind; reward and terminal [H, B, 1], weights [B] in f32.
-struct Sequences {
-    obs: Tensor,
-    action: Tensor,
-    reward: Tensor,
-    terminal: Tensor,
-    weights: Tensor,
-    idxs: Tensor,
-}
-
-/// What one share of the model update hands back: the gradients (in the order of
-/// [`Told::parameters`]), its detached latents [H + 1, len, latent] for the policy update,
-/// and its per-row losses and priorities [len, 1].
-struct ModelShare {
-    grads: Vec<Tensor>,
-    latents: Tensor,
-    consistency: Tensor,
-    reward: Tensor,
-    value: Tensor,
-    priority: Tensor,
+/// TOLD and pi as they are now, in `kind`: taken from `slot` where it holds them in that
+/// kind, else made.
+fn take_copies(
+    slot: &mut Option<(Kind, Told, Policy)>,
+    model: &Told,
+    policy: &Policy,
+    kind: Kind,
+) -> (Kind, Told, Policy) {
+    slot.take().filter(|(k, ..)| *k == kind).unwrap_or_else(|| (kind, model.detached(kind), policy.detached(kind)))
 }
 
 /// The element-wise sum of the shares' gradient lists, in share order, as f32. An undefined
@@ -403,7 +311,7 @@ mod tests {
         let before_model = snapshot(&agent.model_vs);
         let before_pi = snapshot(&agent.pi_vs);
         let zs = Tensor::randn([3, 16, 8], (Kind::Float, Device::Cpu));
-        agent.update_pi(&agent.model.detached(Kind::Float), &agent.policy.leaves(Kind::Float), &zs);
+        agent.update_pi(&agent.model.detached(Kind::Float), &agent.policy.detached(Kind::Float), &zs);
         let after_model = snapshot(&agent.model_vs);
         assert!(before_model.iter().zip(&after_model).all(|(a, b)| a.1.equal(&b.1)), "model (incl. Q) unchanged");
         let after_pi = snapshot(&agent.pi_vs);

@@ -1,7 +1,7 @@
 //! Fused element-wise kernels where libtorch's CPU kernels cost more than the matrix
-//! products around them: the activations ELU and tanh over bf16 tensors, in place for
-//! tensors that need no gradient (planning, targets), and with their derivative for those
-//! that do (the update). libtorch's bf16 elu and tanh go through Sleef's expm1 or MKL's tanh
+//! products around them: the activations ELU and tanh over bf16 tensors, in place where no
+//! gradient is taken (planning, targets), and with their derivative for the update's
+//! backward pass. libtorch's bf16 elu and tanh go through Sleef's expm1 or MKL's tanh
 //! and convert bf16 to f32 and back on every pass, and their backward passes compute
 //! again; these are one pass each, computed in f32 from an e^x - 1 accurate to 1e-5
 //! (relative), vectorised for the CPU they run on.
@@ -66,67 +66,90 @@ pub unsafe fn in_place(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
     Ok(x)
 }
 
-/// `f(x)` for an `x` with a gradient, when `x` is a contiguous bf16 CPU tensor (else handed
-/// back as `Err`). One pass computes f(x) and f'(x); autograd sees y = x * f'(x) with the
-/// derivative held constant, whose backward pass is exactly f's (dL/dx = dL/dy * f'(x), a
-/// single multiplication), and y's values are then overwritten with f(x). The overwrite is
-/// safe: the product's node keeps only the derivative, not its result. The derivative is a
-/// constant to autograd, so a gradient of this gradient (double backward) would be wrong:
-/// TD-MPC takes none.
-pub fn with_gradient(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
-    if !fits(&x) {
-        return Err(x);
+/// x * y, written into `x` (by libtorch where both are not contiguous bf16 CPU tensors of one
+/// shape): the backward pass's dL/df(x) * f'(x), without a new tensor. Each bf16 product is
+/// computed in f32 and rounded to bf16, as libtorch's bf16 mul does.
+///
+/// # Safety
+/// As [`in_place`]: `x` is a fresh result that nothing else holds.
+pub unsafe fn mul_in_place(x: Tensor, y: &Tensor) -> Tensor {
+    if x.requires_grad() {
+        return x * y;
     }
-    let (value, derivative) = tch::no_grad(|| (x.empty_like(), x.empty_like()));
+    if !fits(&x) || !fits(y) || x.size() != y.size() {
+        let mut x = x;
+        let _ = x.g_mul_(y);
+        return x;
+    }
+    // SAFETY: both fit; x is ours alone by the contract, and y is only read.
+    let (data, by) = unsafe { (bits_mut(&x), bits(y)) };
+    for (x, y) in data.iter_mut().zip(by) {
+        *x = to_bf16(from_bf16(*x) * from_bf16(*y));
+    }
+    x
+}
+
+/// (f(x), f'(x)) in one pass, when `x` is a contiguous bf16 CPU tensor (else None): the
+/// update's forward pass keeps the derivative for its backward pass, where dL/dx is
+/// dL/dy * f'(x), one multiplication.
+pub fn with_derivative(f: Activation, x: &Tensor) -> Option<(Tensor, Tensor)> {
+    if !fits(x) {
+        return None;
+    }
+    let (value, derivative) = (x.empty_like(), x.empty_like());
     // SAFETY: all three fit (empty_like of a contiguous tensor is contiguous); x is only
     // read, and the two new tensors are ours alone.
-    let (input, out, slope) = unsafe { (bits(&x), bits_mut(&value), bits_mut(&derivative)) };
+    let (input, out, slope) = unsafe { (bits(x), bits_mut(&value), bits_mut(&derivative)) };
     match f {
         Activation::Elu => map_with_derivative::<Elu>(input, out, slope),
         Activation::Tanh => map_with_derivative::<Tanh>(input, out, slope),
     }
-    let mut y = &x * &derivative;
-    tch::no_grad(|| y.copy_(&value));
-    Ok(y)
+    Some((value, derivative))
 }
 
-/// `$name::<F>(args)` runs `$kernel` for the activation `F` compiled for AVX-512 or AVX2
+/// `$name::<G>(args)` runs `$kernel::<FMA, G>` (G: an activation, or an element type) compiled for AVX-512 or AVX2
 /// (both with FMA) where the CPU has them (the kernel is inlined into each target-feature
 /// function, so each copy is vectorised for its instruction set), else for the baseline
 /// x86-64 the binary targets. The kernel takes `FMA`: whether `madd` may use a fused
 /// multiply-add, which without the instruction would be a libm call.
 macro_rules! multiversioned {
-    ($name:ident, $kernel:ident, ($($arg:ident: $t:ty),*)) => {
-        fn $name<F: Pointwise>($($arg: $t),*) {
+    ($name:ident, $kernel:ident, <$g:ident: $bound:path>, ($($arg:ident: $t:ty),*)) => {
+        #[allow(clippy::too_many_arguments)] // a kernel's slices, in and out
+        fn $name<$g: $bound>($($arg: $t),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512bw,fma")]
-                unsafe fn avx512<F: Pointwise>($($arg: $t),*) {
-                    $kernel::<true, F>($($arg),*)
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx512<$g: $bound>($($arg: $t),*) {
+                    $kernel::<true, $g>($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2<F: Pointwise>($($arg: $t),*) {
-                    $kernel::<true, F>($($arg),*)
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx2<$g: $bound>($($arg: $t),*) {
+                    $kernel::<true, $g>($($arg),*)
                 }
                 if is_x86_feature_detected!("avx512f")
                     && is_x86_feature_detected!("avx512bw")
                     && is_x86_feature_detected!("fma")
                 {
                     // SAFETY: the CPU has AVX-512F, AVX-512BW and FMA (checked just above).
-                    return unsafe { avx512::<F>($($arg),*) };
+                    return unsafe { avx512::<$g>($($arg),*) };
                 }
                 if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
                     // SAFETY: the CPU has AVX2 and FMA (checked just above).
-                    return unsafe { avx2::<F>($($arg),*) };
+                    return unsafe { avx2::<$g>($($arg),*) };
                 }
             }
-            $kernel::<false, F>($($arg),*)
+            $kernel::<false, $g>($($arg),*)
         }
     };
 }
 
-multiversioned!(map_in_place, map_bf16, (data: &mut [u16]));
-multiversioned!(map_with_derivative, map_with_derivative_bf16, (x: &[u16], value: &mut [u16], derivative: &mut [u16]));
+multiversioned!(map_in_place, map_bf16, <F: Pointwise>, (data: &mut [u16]));
+multiversioned!(map_with_derivative, map_with_derivative_bf16, <F: Pointwise>, (x: &[u16], value: &mut [u16], derivative: &mut [u16]));
+
+mod norm;
+pub use norm::{NormTanh, layer_norm_tanh};
 
 /// An activation as the kernels compute it, per element in f32: (f(x), f'(x)). Where only
 /// f(x) is stored the derivative's arithmetic is dead code, which the compiler drops.
@@ -293,26 +316,36 @@ mod tests {
     }
 
     #[test]
-    fn activations_with_a_gradient_have_our_values_and_exact_gradients() {
+    fn derivatives_are_exact_and_values_those_without_a_derivative() {
         for f in [Activation::Elu, Activation::Tanh] {
-            let x = grid(Kind::BFloat16).set_requires_grad(true);
-            let weights = Tensor::rand([240_001], (Kind::Float, Device::Cpu)).to_kind(Kind::BFloat16);
-            let ours = with_gradient(f, x.shallow_clone()).unwrap();
-            let want_value = unsafe { in_place(f, x.detach().copy()) }.unwrap();
-            assert!(ours.detach().equal(&want_value), "{f:?}: the same values as without a gradient");
-            let loss = (&ours * &weights).to_kind(Kind::Float).sum(Kind::Float);
-            let got = Tensor::run_backward(&[loss], &[&x], false, false).remove(0);
-            // The same inputs in f64, through libtorch: f'(x) * w. (libtorch's own bf16 tanh
+            let x = grid(Kind::BFloat16);
+            let (value, derivative) = with_derivative(f, &x).unwrap();
+            let want_value = unsafe { in_place(f, x.copy()) }.unwrap();
+            assert!(value.equal(&want_value), "{f:?}: the same values as without a derivative");
+            // The same inputs in f64, through libtorch autograd. (libtorch's own bf16 tanh
             // gradient is 1 - y^2 of the rounded y, 0 once tanh rounds to 1: not a reference.)
-            let exact_x = x.detach().to_kind(Kind::Double).set_requires_grad(true);
-            let exact_loss = (libtorch(f, &exact_x) * weights.to_kind(Kind::Double)).sum(Kind::Double);
+            let exact_x = x.to_kind(Kind::Double).set_requires_grad(true);
+            let exact_loss = libtorch(f, &exact_x).sum(Kind::Double);
             let want = Tensor::run_backward(&[exact_loss], &[&exact_x], false, false).remove(0);
-            // f'(x) and then f'(x) * w each rounded to bf16: within two bf16 ulps.
-            // Gradients below 1e-15 count as 0: f64's 1 - tanh^2 is 0 for |x| > 19, where
-            // ours is still e.g. 1e-16.
-            let excess = within_ulps(&got, &want, 2.0, 1e-15);
-            assert!(excess <= 0.0, "{f:?}: gradients more than two bf16 ulps from exact: {excess}");
+            // f'(x) rounded once to bf16: within one bf16 ulp. Derivatives below 1e-15 count
+            // as 0: f64's 1 - tanh^2 is 0 for |x| > 19, where ours is still e.g. 1e-16.
+            let excess = within_ulps(&derivative, &want, 1.0, 1e-15);
+            assert!(excess <= 0.0, "{f:?}: derivatives more than one bf16 ulp from exact: {excess}");
         }
+    }
+
+    #[test]
+    fn products_in_place_equal_libtorchs() {
+        let x = grid(Kind::BFloat16);
+        let y = Tensor::randn([240_001], (Kind::Float, Device::Cpu)).to_kind(Kind::BFloat16);
+        let want = &x * &y;
+        // SAFETY: a fresh copy that nothing else holds.
+        let got = unsafe { mul_in_place(x.copy(), &y) };
+        assert!(got.equal(&want), "bit for bit");
+        let strided = Tensor::ones([4, 4], (Kind::BFloat16, Device::Cpu)).transpose(0, 1);
+        // SAFETY: as above.
+        let by_libtorch = unsafe { mul_in_place(strided.copy(), &strided) };
+        assert!(by_libtorch.equal(&(&strided * &strided)), "what does not fit goes to libtorch");
     }
 
     #[test]
@@ -323,7 +356,6 @@ mod tests {
         let graph = Tensor::ones([3], (Kind::BFloat16, Device::Cpu)).set_requires_grad(true);
         assert!(unsafe { in_place(Activation::Tanh, graph) }.is_err(), "needs a gradient");
         assert!(unsafe { in_place(Activation::Elu, Tensor::ones([3], (Kind::Float, Device::Cpu))) }.is_err(), "f32");
-        let f32_graph = Tensor::ones([3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        assert!(with_gradient(Activation::Tanh, f32_graph).is_err(), "f32 with a gradient");
+        assert!(with_derivative(Activation::Tanh, &Tensor::ones([3], (Kind::Float, Device::Cpu))).is_none(), "f32");
     }
 }

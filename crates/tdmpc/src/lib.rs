@@ -1,6 +1,7 @@
 //! The TD-MPC agent (Hansen, Wang, Su 2022), as the reference implementation runs it:
 //! TOLD ([`model`]), the MPPI planner ([`planner`]), prioritised sequence replay
-//! ([`replay`]), the update ([`agent`]) and the hyperparameters ([`config`]).
+//! ([`replay`]), the agent ([`agent`]), its update's losses and gradients ([`update`]) and the
+//! hyperparameters ([`config`]).
 //! tch only: no Python, so every piece is testable in milliseconds.
 
 pub mod adam;
@@ -12,6 +13,7 @@ pub mod model;
 pub mod parallel;
 pub mod planner;
 pub mod replay;
+pub mod update;
 
 pub use agent::{TdMpc, UpdateStats};
 pub use config::{Config, Linear, Precision};

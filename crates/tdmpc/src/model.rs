@@ -2,16 +2,17 @@
 //! and the policy pi, with the reference's layer shapes and initialisation.
 //!
 //! Parameters are f32 masters. Every layer computes in the kind of its input: a bf16 input
-//! casts the weights to bf16 on the way (autocast by hand). [`Told::leaves`] casts every
-//! weight once instead, for an update: the copies are leaves of their own, whose gradients
-//! the update takes and hands to the optimiser of the f32 masters; [`Told::detached`] makes
-//! a snapshot outside every gradient, for planning and targets.
+//! casts the weights to bf16 on the way (autocast by hand). [`Told::detached`] casts every
+//! weight once instead, into a snapshot outside every gradient: planning, targets, and the
+//! update, whose backward passes are written out in [`backward`].
 
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
 
 use crate::Config;
 use crate::kernels::{self, Activation};
+
+pub mod backward;
 
 /// y = x W^T + b, computed in the kind of x.
 #[derive(Debug)]
@@ -46,18 +47,13 @@ impl Dense {
     }
 }
 
-/// `f(x)` by our bf16 kernels where they apply ([`kernels`]: in place without a gradient,
-/// else with the derivative), by `libtorch` otherwise. libtorch's bf16 elu and tanh were the
-/// largest single costs of planning and of the update (results/perf/README.md). `x` must be
-/// a fresh result that nothing else holds (every caller passes a layer's output).
+/// `f(x)` by our bf16 kernels where they apply ([`kernels::in_place`]), by libtorch otherwise
+/// (f32, or an input with a gradient: the tests' autograd reference of the update). libtorch's
+/// bf16 elu and tanh were the largest single costs of planning (results/perf/README.md). `x`
+/// must be a fresh result that nothing else holds (every caller passes a layer's output).
 fn activation(f: Activation, x: Tensor, libtorch: impl Fn(&Tensor) -> Tensor) -> Tensor {
-    let result = if x.requires_grad() {
-        kernels::with_gradient(f, x)
-    } else {
-        // SAFETY: x is a fresh layer output: no other handle to its memory exists.
-        unsafe { kernels::in_place(f, x) }
-    };
-    result.unwrap_or_else(|x| libtorch(&x))
+    // SAFETY: x is a fresh layer output: no other handle to its memory exists.
+    unsafe { kernels::in_place(f, x) }.unwrap_or_else(|x| libtorch(&x))
 }
 
 /// ELU. Where the kernels do not apply, f32 without a gradient is computed as
@@ -181,7 +177,8 @@ impl Told {
     }
 
     /// A copy computing in `kind` whose weights are new leaves of autograd, in the order of
-    /// [`Told::parameters`]: an update takes the gradients w.r.t. them (autograd.grad).
+    /// [`Told::parameters`]: the tests' autograd reference takes the gradients w.r.t. them.
+    #[cfg(test)]
     pub fn leaves(&self, kind: Kind) -> Self {
         self.map(&leaf(kind))
     }
@@ -250,6 +247,7 @@ impl Policy {
     }
 
     /// As [`Told::leaves`].
+    #[cfg(test)]
     pub fn leaves(&self, kind: Kind) -> Self {
         Policy { pi: self.pi.map(&leaf(kind)), action_dim: self.action_dim }
     }
@@ -277,6 +275,7 @@ impl Policy {
 }
 
 /// A copy of a weight in `kind` that is a leaf of autograd: gradients stop at it.
+#[cfg(test)]
 fn leaf(kind: Kind) -> impl Fn(&Tensor) -> Tensor {
     move |t| t.detach().to_kind(kind).set_requires_grad(true)
 }
@@ -287,12 +286,10 @@ fn perturb(mu: Tensor, eps: &Tensor, std: f64) -> Tensor {
     let bound = 1.0 - 1e-6;
     let x = &mu + (eps * std).clamp(-0.3, 0.3);
     let clamped = x.clamp(-bound, bound);
+    if !x.requires_grad() {
+        return clamped;
+    }
     &x - x.detach() + clamped.detach()
-}
-
-/// Mean-over-the-last-dim squared error per row, [.., 1].
-pub fn mse_rows(a: &Tensor, b: &Tensor) -> Tensor {
-    (a - b).square().mean_dim(-1, true, Kind::Float)
 }
 
 #[cfg(test)]
