@@ -16,8 +16,8 @@ const WINDOW: Duration = Duration::from_millis(300);
 /// The threads for a run into `out`: a run being resumed keeps its own (a resume must compute
 /// as the run did), a new one takes the idle cores, with a note when that is fewer than all.
 pub fn for_run(out: &Path) -> Result<usize> {
-    if let Some(manifest) = Manifest::read(out)? {
-        return Ok(manifest.threads);
+    if let Some(threads) = Manifest::resumed_threads(out)? {
+        return Ok(threads);
     }
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let idle = idle_cores(cores, WINDOW);

@@ -60,8 +60,7 @@ pub fn run_cell(suite: &Suite, index: usize, threads: usize) -> Result<f64> {
             return Err(SuiteError::Orphaned);
         }
     }
-    // A resumed cell keeps the thread count it started with (resume = uninterrupted).
-    let threads = Manifest::read(&cell.dir)?.map_or(threads, |m| m.threads);
+    let threads = Manifest::resumed_threads(&cell.dir)?.unwrap_or(threads);
     if supervisor.is_some() {
         return crate::driver::train(&cell.train_args(suite, threads));
     }

@@ -89,6 +89,12 @@ impl Manifest {
         serde_json::from_str(&text).map(Some).map_err(|e| SuiteError::Manifest { path, message: e.to_string() })
     }
 
+    /// The thread count of the run in `dir`, if it has started: a resumed run keeps it, so that
+    /// it computes as the uninterrupted run would have.
+    pub fn resumed_threads(dir: &Path) -> Result<Option<usize>> {
+        Ok(Self::read(dir)?.map(|manifest| manifest.threads))
+    }
+
     pub fn write(&self, dir: &Path) -> Result<()> {
         let path = dir.join(super::MANIFEST);
         let text = serde_json::to_string_pretty(self)
