@@ -31,18 +31,20 @@ static WRITTEN: Mutex<Written> = Mutex::new(Written::Nothing);
 /// Save a checkpoint with `write`: a stopping signal waits until it is complete, and the
 /// stop is then reported as resumable from `env_step`.
 pub fn checkpoint<T>(env_step: u64, write: impl FnOnce() -> Result<T>) -> Result<T> {
-    let mut written = WRITTEN.lock().unwrap_or_else(|e| e.into_inner());
-    let result = write()?;
-    *written = Written::Checkpoint(env_step);
-    Ok(result)
+    record(Written::Checkpoint(env_step), write)
 }
 
 /// Finish the run with `write` (manifest, done marker, checkpoint removal) before a stopping
 /// signal takes effect; a signal after it ends the process as a success.
 pub fn finishing<T>(write: impl FnOnce() -> Result<T>) -> Result<T> {
+    record(Written::Run, write)
+}
+
+/// `write` with stopping signals held off, then `what` it wrote recorded (not if it failed).
+fn record<T>(what: Written, write: impl FnOnce() -> Result<T>) -> Result<T> {
     let mut written = WRITTEN.lock().unwrap_or_else(|e| e.into_inner());
     let result = write()?;
-    *written = Written::Run;
+    *written = what;
     Ok(result)
 }
 
