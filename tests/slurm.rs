@@ -82,32 +82,41 @@ fn squeue(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// Poll `done` every `every` until it holds; fail with `what_failed()` after PATIENCE.
+fn poll_until(every: Duration, done: impl Fn() -> bool, what_failed: impl Fn() -> String) {
+    let start = Instant::now();
+    while !done() {
+        assert!(start.elapsed() < PATIENCE, "after {PATIENCE:?}: {}", what_failed());
+        std::thread::sleep(every);
+    }
+}
+
 /// Wait until no task of `job` is pending or running.
 fn wait_for(job: &str) {
-    let start = Instant::now();
-    while !squeue(&["-h", "-r", "-j", job, "-t", "PD,R,CG,CF,RQ,S", "-o", "%i"]).trim().is_empty() {
-        assert!(start.elapsed() < PATIENCE, "job {job} still queued after {PATIENCE:?}: {}", squeue(&["-t", "all"]));
-        std::thread::sleep(Duration::from_millis(500));
-    }
+    poll_until(
+        Duration::from_millis(500),
+        || squeue(&["-h", "-r", "-j", job, "-t", "PD,R,CG,CF,RQ,S", "-o", "%i"]).trim().is_empty(),
+        || format!("job {job} still queued: {}", squeue(&["-t", "all"])),
+    );
 }
 
 /// Wait until `cell` has a checkpoint and at least `episodes` training rows.
 fn wait_for_training(cell: &Path, episodes: usize) {
-    let start = Instant::now();
     let rows = || std::fs::read_to_string(cell.join("train.csv")).map_or(0, |t| t.lines().count().saturating_sub(1));
-    while !(cell.join("checkpoint/progress.json").exists() && rows() >= episodes) {
-        assert!(start.elapsed() < PATIENCE, "{} never trained", cell.display());
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    poll_until(
+        Duration::from_millis(100),
+        || cell.join("checkpoint/progress.json").exists() && rows() >= episodes,
+        || format!("{} never trained", cell.display()),
+    );
 }
 
 /// A requeued task waits about two minutes before Slurm starts it again: start it now.
 fn start_when_requeued(task: &str) {
-    let start = Instant::now();
-    while squeue(&["-h", "-j", task, "-o", "%T"]).trim() != "PENDING" {
-        assert!(start.elapsed() < PATIENCE, "{task} was not requeued: {}", squeue(&["-t", "all"]));
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    poll_until(
+        Duration::from_millis(200),
+        || squeue(&["-h", "-j", task, "-o", "%T"]).trim() == "PENDING",
+        || format!("{task} was not requeued: {}", squeue(&["-t", "all"])),
+    );
     // slurmd refuses to launch a job it is still cleaning up after ("already killed, do not
     // launch batch job"), and the task then fails: let the old attempt's end settle first.
     std::thread::sleep(Duration::from_secs(5));
