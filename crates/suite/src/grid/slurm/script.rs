@@ -80,7 +80,7 @@ impl SlurmOptions {
             })?;
             // slurmctld signals on a 30-second tick, up to 60 s before the asked time.
             let least = self.signal_before_s.saturating_add(60);
-            if seconds.is_some_and(|s| s <= least) {
+            if matches!(seconds, TimeLimit::Seconds(s) if s <= least) {
                 return Err(bad(
                     "--time",
                     time,
@@ -123,11 +123,18 @@ const OWN_OPTIONS: [(&str, &str); 7] = [
     ),
 ];
 
-/// A time limit in seconds, from any of sbatch's --time formats; `None` for no limit
-/// (UNLIMITED, INFINITE or 0); an error (outer `None`) for what sbatch would refuse.
-fn time_limit_s(text: &str) -> Option<Option<u64>> {
+/// A job's time limit as sbatch's --time gives it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TimeLimit {
+    Seconds(u64),
+    /// UNLIMITED, INFINITE or 0.
+    Unlimited,
+}
+
+/// The time limit in any of sbatch's --time formats; None for what sbatch would refuse.
+fn time_limit_s(text: &str) -> Option<TimeLimit> {
     if ["unlimited", "infinite", "0"].contains(&text.to_ascii_lowercase().as_str()) {
-        return Some(None);
+        return Some(TimeLimit::Unlimited);
     }
     let number = |s: &str| (!s.is_empty() && s.bytes().all(|b| b.is_ascii_digit())).then(|| s.parse::<u64>().ok())?;
     let (days, rest) = match text.split_once('-') {
@@ -145,7 +152,7 @@ fn time_limit_s(text: &str) -> Option<Option<u64>> {
         _ => return None,
     };
     let seconds = d.checked_mul(86400)?.checked_add(h.checked_mul(3600)?)?.checked_add(m.checked_mul(60)?)?;
-    Some(Some(seconds.checked_add(s)?))
+    Some(TimeLimit::Seconds(seconds.checked_add(s)?))
 }
 
 /// Where the array's task logs go, one `<job id>_<cell index>.log` each.
@@ -306,10 +313,10 @@ mod tests {
     fn time_limits_read_as_sbatch_reads_them() {
         let cases = [("30", 1800), ("5:30", 330), ("1:00:00", 3600), ("2-3", 183600), ("1-0:1", 86460)];
         for (text, seconds) in cases {
-            assert_eq!(time_limit_s(text), Some(Some(seconds)), "{text}");
+            assert_eq!(time_limit_s(text), Some(TimeLimit::Seconds(seconds)), "{text}");
         }
         for text in ["UNLIMITED", "infinite", "0"] {
-            assert_eq!(time_limit_s(text), Some(None), "{text}: no limit");
+            assert_eq!(time_limit_s(text), Some(TimeLimit::Unlimited), "{text}");
         }
         for text in ["", "1:2:3:4", "a", "1-", "-1", "1:x", "99999999999999999999", "999999999999999-0"] {
             assert_eq!(time_limit_s(text), None, "{text}");
