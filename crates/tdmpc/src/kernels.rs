@@ -105,11 +105,12 @@ pub fn with_derivative(f: Activation, x: &Tensor) -> Option<(Tensor, Tensor)> {
     Some((value, derivative))
 }
 
-/// `$name::<G>(args)` runs `$kernel::<FMA, G>` (G: an activation, or an element type) compiled for AVX-512 or AVX2
-/// (both with FMA) where the CPU has them (the kernel is inlined into each target-feature
-/// function, so each copy is vectorised for its instruction set), else for the baseline
-/// x86-64 the binary targets. The kernel takes `FMA`: whether `madd` may use a fused
-/// multiply-add, which without the instruction would be a libm call.
+/// `$name::<G>(args)` runs `$kernel::<FMA, BF16, G>` (G: an activation, or an element type)
+/// compiled for AVX-512 or AVX2 (both with FMA) where the CPU has them (the kernel is inlined
+/// into each target-feature function, so each copy is vectorised for its instruction set), else
+/// for the baseline x86-64 the binary targets. The kernel takes `FMA`: whether `madd` may use a
+/// fused multiply-add, which without the instruction would be a libm call; and `BF16`: whether
+/// the CPU rounds f32 to bf16 by instruction (AVX512-BF16), which [`Element::narrow`] then uses.
 macro_rules! multiversioned {
     ($name:ident, $kernel:ident, <$g:ident: $bound:path>, ($($arg:ident: $t:ty),*)) => {
         #[allow(clippy::too_many_arguments)] // a kernel's slices, in and out
@@ -118,27 +119,32 @@ macro_rules! multiversioned {
             {
                 #[target_feature(enable = "avx512f,avx512bw,fma")]
                 #[allow(clippy::too_many_arguments)]
-                unsafe fn avx512<$g: $bound>($($arg: $t),*) {
-                    $kernel::<true, $g>($($arg),*)
+                unsafe fn avx512<const BF16: bool, $g: $bound>($($arg: $t),*) {
+                    $kernel::<true, BF16, $g>($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn avx2<$g: $bound>($($arg: $t),*) {
-                    $kernel::<true, $g>($($arg),*)
+                    $kernel::<true, false, $g>($($arg),*)
                 }
                 if is_x86_feature_detected!("avx512f")
                     && is_x86_feature_detected!("avx512bw")
                     && is_x86_feature_detected!("fma")
                 {
+                    if is_x86_feature_detected!("avx512bf16") {
+                        // SAFETY: the CPU has AVX-512F, AVX-512BW, FMA and AVX512-BF16
+                        // (checked just above).
+                        return unsafe { avx512::<true, $g>($($arg),*) };
+                    }
                     // SAFETY: the CPU has AVX-512F, AVX-512BW and FMA (checked just above).
-                    return unsafe { avx512::<$g>($($arg),*) };
+                    return unsafe { avx512::<false, $g>($($arg),*) };
                 }
                 if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
                     // SAFETY: the CPU has AVX2 and FMA (checked just above).
                     return unsafe { avx2::<$g>($($arg),*) };
                 }
             }
-            $kernel::<false, $g>($($arg),*)
+            $kernel::<false, false, $g>($($arg),*)
         }
     };
 }
@@ -204,10 +210,35 @@ fn to_bf16(x: f32) -> u16 {
     if x.is_nan() { (bits >> 16) as u16 | 0x0040 } else { rounded }
 }
 
-/// An element type the kernels read and write: bf16 (as its bits) or f32.
+/// [`to_bf16`] over a slice by AVX512-BF16's conversion, 16 values per instruction, which
+/// replaces the bit arithmetic's eight. It rounds the same way, but flushes f32 denormals
+/// (below 1.2e-38, which no activation or product of the update comes near) to zero.
+///
+/// # Safety
+/// The CPU must have AVX-512F and AVX512-BF16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn to_bf16_by_instruction(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::{__m256bh, __m256i, _mm256_storeu_si256, _mm512_cvtneps_pbh, _mm512_loadu_ps};
+    let (mut src_blocks, mut dst_blocks) = (src.chunks_exact(16), dst.chunks_exact_mut(16));
+    for (s, d) in (&mut src_blocks).zip(&mut dst_blocks) {
+        // SAFETY: s holds 16 f32 and d room for 16 bf16 (32 bytes); both may be unaligned.
+        unsafe {
+            let rounded = _mm512_cvtneps_pbh(_mm512_loadu_ps(s.as_ptr()));
+            _mm256_storeu_si256(d.as_mut_ptr().cast::<__m256i>(), std::mem::transmute::<__m256bh, __m256i>(rounded));
+        }
+    }
+    for (d, s) in dst_blocks.into_remainder().iter_mut().zip(src_blocks.remainder()) {
+        *d = to_bf16(*s);
+    }
+}
+
+/// An element type the kernels read and write: bf16 (as its bits) or f32. The kernels compute
+/// in f32 buffers and store a buffer at a time, so that bf16's rounding can be one instruction.
 trait Element: Copy {
     fn load(self) -> f32;
-    fn store(x: f32) -> Self;
+    /// `dst <- src` in this type; `BF16`: the CPU has AVX512-BF16 (see `multiversioned`).
+    fn narrow<const BF16: bool>(src: &[f32], dst: &mut [Self]);
 }
 
 impl Element for u16 {
@@ -216,8 +247,16 @@ impl Element for u16 {
         from_bf16(self)
     }
     #[inline(always)]
-    fn store(x: f32) -> Self {
-        to_bf16(x)
+    fn narrow<const BF16: bool>(src: &[f32], dst: &mut [Self]) {
+        #[cfg(target_arch = "x86_64")]
+        if BF16 {
+            // SAFETY: BF16 is true only in the kernel copies that `multiversioned` runs where
+            // the CPU has AVX-512F and AVX512-BF16.
+            return unsafe { to_bf16_by_instruction(src, dst) };
+        }
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d = to_bf16(*s);
+        }
     }
 }
 
@@ -227,10 +266,13 @@ impl Element for f32 {
         self
     }
     #[inline(always)]
-    fn store(x: f32) -> Self {
-        x
+    fn narrow<const BF16: bool>(src: &[f32], dst: &mut [Self]) {
+        dst.copy_from_slice(src);
     }
 }
+
+/// How many elements the kernels compute into an f32 buffer before storing them.
+const BLOCK: usize = 256;
 
 impl Pointwise for Elu {
     /// ELU(x) = max(x, e^min(x, 0) - 1), since e^x - 1 >= x everywhere; e^x - 1 as
@@ -262,25 +304,45 @@ impl Pointwise for Tanh {
 }
 
 #[inline(always)]
-fn map_bf16<const FMA: bool, F: Pointwise>(data: &mut [u16]) {
-    for b in data {
-        *b = to_bf16(F::with_derivative::<FMA>(from_bf16(*b)).0);
+fn map_bf16<const FMA: bool, const BF16: bool, F: Pointwise>(data: &mut [u16]) {
+    let mut value = [0f32; BLOCK];
+    for block in data.chunks_mut(BLOCK) {
+        let value = &mut value[..block.len()];
+        for (y, x) in value.iter_mut().zip(block.iter()) {
+            *y = F::with_derivative::<FMA>(from_bf16(*x)).0;
+        }
+        u16::narrow::<BF16>(value, block);
     }
 }
 
 /// x <- x * y, each product in f32 and stored back in E.
 #[inline(always)]
-fn mul_elements<const FMA: bool, E: Element>(x: &mut [E], y: &[E]) {
-    for (x, y) in x.iter_mut().zip(y) {
-        *x = E::store(x.load() * y.load());
+fn mul_elements<const FMA: bool, const BF16: bool, E: Element>(x: &mut [E], y: &[E]) {
+    let mut product = [0f32; BLOCK];
+    for (x, y) in x.chunks_mut(BLOCK).zip(y.chunks(BLOCK)) {
+        let product = &mut product[..x.len()];
+        for ((p, x), y) in product.iter_mut().zip(x.iter()).zip(y) {
+            *p = x.load() * y.load();
+        }
+        E::narrow::<BF16>(product, x);
     }
 }
 
 #[inline(always)]
-fn map_with_derivative_bf16<const FMA: bool, F: Pointwise>(x: &[u16], value: &mut [u16], derivative: &mut [u16]) {
-    for ((x, y), d) in x.iter().zip(value).zip(derivative) {
-        let (v, slope) = F::with_derivative::<FMA>(from_bf16(*x));
-        (*y, *d) = (to_bf16(v), to_bf16(slope));
+fn map_with_derivative_bf16<const FMA: bool, const BF16: bool, F: Pointwise>(
+    x: &[u16],
+    value: &mut [u16],
+    derivative: &mut [u16],
+) {
+    let (mut v, mut d) = ([0f32; BLOCK], [0f32; BLOCK]);
+    let blocks = x.chunks(BLOCK).zip(value.chunks_mut(BLOCK)).zip(derivative.chunks_mut(BLOCK));
+    for ((x, value), derivative) in blocks {
+        let (v, d) = (&mut v[..x.len()], &mut d[..x.len()]);
+        for ((v, d), x) in v.iter_mut().zip(d.iter_mut()).zip(x) {
+            (*v, *d) = F::with_derivative::<FMA>(from_bf16(*x));
+        }
+        u16::narrow::<BF16>(v, value);
+        u16::narrow::<BF16>(d, derivative);
     }
 }
 
@@ -322,6 +384,30 @@ mod tests {
             assert_eq!(tanh(f32::NEG_INFINITY).0, -1.0);
             assert_eq!(tanh(0.0), (0.0, 1.0));
         }
+    }
+
+    #[test]
+    fn the_conversion_instruction_rounds_as_the_bit_arithmetic_does() {
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16") {
+            // A stride over all f32 bit patterns (NaNs and infinities among them), and every
+            // bf16 value's tie (its f32 exactly halfway to the next); not a multiple of 16
+            // long, so the tail is converted too. Denormals are left out: the instruction
+            // flushes them to zero.
+            let strided = (0..=u32::MAX).step_by(4099).map(f32::from_bits);
+            let ties = (0..=u16::MAX).map(|b| f32::from_bits(u32::from(b) << 16 | 0x8000));
+            let values: Vec<f32> = strided.chain(ties).filter(|x| !x.is_subnormal()).collect();
+            let (mut by_bits, mut by_instruction) = (vec![0u16; values.len()], vec![0u16; values.len()]);
+            u16::narrow::<false>(&values, &mut by_bits);
+            // SAFETY: the CPU has AVX-512F and AVX512-BF16 (checked above).
+            unsafe { to_bf16_by_instruction(&values, &mut by_instruction) };
+            for ((x, a), b) in values.iter().zip(&by_bits).zip(&by_instruction) {
+                let same = if x.is_nan() { from_bf16(*a).is_nan() && from_bf16(*b).is_nan() } else { a == b };
+                assert!(same, "{x:e} ({:#010x}): {a:#06x} by bits, {b:#06x} by instruction", x.to_bits());
+            }
+            return;
+        }
+        eprintln!("skipped: this CPU has no AVX512-BF16, so the kernels round by bit arithmetic only");
     }
 
     /// libtorch's activation, the reference the kernels are held to.

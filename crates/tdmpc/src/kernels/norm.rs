@@ -162,7 +162,7 @@ multiversioned!(backward, backward_rows, <E: Element>, (
 ));
 
 #[inline(always)]
-fn forward_rows<const FMA: bool, E: Element>(
+fn forward_rows<const FMA: bool, const BF16: bool, E: Element>(
     h: &[E],
     gamma: &[f32],
     beta: &[f32],
@@ -172,7 +172,7 @@ fn forward_rows<const FMA: bool, E: Element>(
     rstd: &mut [f32],
 ) {
     let width = gamma.len();
-    let mut x = vec![0f32; width];
+    let (mut x, mut t, mut dt) = (vec![0f32; width], vec![0f32; width], vec![0f32; width]);
     let rows = h.chunks_exact(width).zip(value.chunks_exact_mut(width)).zip(slope.chunks_exact_mut(width));
     for (((row, y), s), (m, inv)) in rows.zip(mean.iter_mut().zip(rstd.iter_mut())) {
         for (x, h) in x.iter_mut().zip(row) {
@@ -181,10 +181,11 @@ fn forward_rows<const FMA: bool, E: Element>(
         *m = sum_of(&x, &x, |x, _| x) / width as f32;
         let variance = sum_of(&x, &x, |x, _| (x - *m) * (x - *m)) / width as f32;
         *inv = 1.0 / (variance + EPS).sqrt();
-        for ((((x, g), b), y), s) in x.iter().zip(gamma).zip(beta).zip(y.iter_mut()).zip(s.iter_mut()) {
-            let (t, dt) = Tanh::with_derivative::<FMA>(madd::<FMA>((x - *m) * *inv, *g, *b));
-            (*y, *s) = (E::store(t), E::store(dt));
+        for ((((x, g), b), t), dt) in x.iter().zip(gamma).zip(beta).zip(t.iter_mut()).zip(dt.iter_mut()) {
+            (*t, *dt) = Tanh::with_derivative::<FMA>(madd::<FMA>((x - *m) * *inv, *g, *b));
         }
+        E::narrow::<BF16>(&t, y);
+        E::narrow::<BF16>(&dt, s);
     }
 }
 
@@ -193,7 +194,7 @@ fn forward_rows<const FMA: bool, E: Element>(
 /// dL/dgamma += gy * n and dL/dbeta += gy over the rows.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)] // the kernel's inputs and outputs, as slices
-fn backward_rows<const FMA: bool, E: Element>(
+fn backward_rows<const FMA: bool, const BF16: bool, E: Element>(
     h: &[E],
     gamma: &[f32],
     mean: &[f32],
@@ -205,7 +206,7 @@ fn backward_rows<const FMA: bool, E: Element>(
     d_beta: &mut [f32],
 ) {
     let width = gamma.len();
-    let (mut g, mut n) = (vec![0f32; width], vec![0f32; width]);
+    let (mut g, mut n, mut dx_row) = (vec![0f32; width], vec![0f32; width], vec![0f32; width]);
     let rows = h
         .chunks_exact(width)
         .zip(slope.chunks_exact(width))
@@ -222,9 +223,10 @@ fn backward_rows<const FMA: bool, E: Element>(
         }
         let mean_g = sum_of(&g, &g, |g, _| g) / width as f32;
         let mean_gn = sum_of(&g, &n, |g, n| g * n) / width as f32;
-        for ((dx, g), n) in dx.iter_mut().zip(&g).zip(&n) {
-            *dx = E::store(inv * (g - mean_g - n * mean_gn));
+        for ((d, g), n) in dx_row.iter_mut().zip(&g).zip(&n) {
+            *d = inv * (g - mean_g - n * mean_gn);
         }
+        E::narrow::<BF16>(&dx_row, dx);
     }
 }
 
