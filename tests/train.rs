@@ -82,7 +82,21 @@ fn tdmpc_learns_pendulum() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["config"]["num_samples"], "64");
     assert_eq!(manifest["versions"]["torch"], "2.15.0");
+    assert_wall_breakdown(&manifest, &["env_s", "act_s", "update_s", "evaluation_s", "checkpoint_s"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("wall "), "train says where the time went");
     assert!(dir.join("done").exists());
+}
+
+/// The manifest's wall time by phase: every phase there and none negative, `busy` taking some
+/// time, and the timed phases (all but `other_s`) within the run's wall time and covering most
+/// of it (what they leave is bookkeeping: rows, the replay's pushes).
+fn assert_wall_breakdown(manifest: &serde_json::Value, busy: &[&str]) {
+    let (wall, total) = (&manifest["wall_breakdown_s"], manifest["wall_s"].as_f64().unwrap());
+    let phases = ["env_s", "act_s", "update_s", "evaluation_s", "checkpoint_s", "other_s"];
+    assert!(phases.iter().all(|k| wall[k].as_f64().is_some_and(|s| s >= 0.0)), "{wall}");
+    assert!(busy.iter().all(|k| wall[k].as_f64().unwrap() > 0.0), "{busy:?} took time: {wall}");
+    let timed: f64 = phases[..5].iter().map(|k| wall[k].as_f64().unwrap()).sum();
+    assert!(timed <= total + 1e-6 && timed >= 0.5 * total, "the phases ({timed} s) cover the run's {total} s: {wall}");
 }
 
 #[test]
@@ -113,6 +127,10 @@ fn a_killed_run_resumes_to_the_same_results() {
         let (a, b) = (without_wall(csv(&whole.join(file))), without_wall(csv(&killed.join(file))));
         assert_eq!(a, b, "{file}: a resumed run matches an uninterrupted one, with no row lost or doubled");
     }
+    // The wall time by phase goes on from the checkpoint, as the wall time does.
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(killed.join("manifest.json")).unwrap()).unwrap();
+    assert_wall_breakdown(&manifest, &["env_s", "act_s", "update_s", "evaluation_s", "checkpoint_s"]);
     // A changed config is refused rather than mixed into the old run.
     let out = train(&killed, args.0, args.1, args.2, &["--set", "seed_steps=300"]).output().unwrap();
     assert!(!out.status.success());
@@ -167,6 +185,7 @@ fn sac_runs_on_the_same_protocol_and_schema_as_tdmpc() {
     assert_eq!(manifest["config"]["sac_protocol"], "sb3");
     assert_eq!(manifest["sac_protocol"]["sb3_arguments"]["batch_size"], 256, "as the SB3 model holds it");
     assert!(manifest["versions"]["stable_baselines3"].is_string());
+    assert_wall_breakdown(&manifest, &["env_s", "act_s", "update_s", "evaluation_s"]);
     assert!(
         sac_dir.join("done").exists() && !sac_dir.join("checkpoint").exists(),
         "a finished run keeps no checkpoint"

@@ -11,6 +11,7 @@ import difflib
 import inspect
 import json
 import math
+import time
 
 import torch  # before anything that may load MuJoCo's GL stack (docs/architecture.md, "Facts of the stack")
 import torch._dynamo  # noqa: F401  (SB3 imports it; triton segfaults if MuJoCo's EGL came first)
@@ -294,10 +295,24 @@ def describe(model, name, repeat, agent_steps):
 
 def learn(model, steps):
     """Train for `steps` more agent steps (with train_freq k, SB3 collects whole rollouts of k
-    steps, so up to k - 1 more); return the losses noted at each finished episode."""
+    steps, so up to k - 1 more); return the losses noted at each finished episode, and the
+    seconds SB3's gradient steps took (model.train, timed for the run's wall-time breakdown)."""
     callback = EpisodeLosses()
-    model.learn(total_timesteps=steps, reset_num_timesteps=False, progress_bar=False, callback=callback)
-    return callback.rows
+    train, seconds = model.train, [0.0]
+
+    def timed_train(*args, **kwargs):
+        started = time.perf_counter()
+        try:
+            return train(*args, **kwargs)
+        finally:
+            seconds[0] += time.perf_counter() - started
+
+    model.train = timed_train  # an instance attribute over SAC.train, removed below
+    try:
+        model.learn(total_timesteps=steps, reset_num_timesteps=False, progress_bar=False, callback=callback)
+    finally:
+        del model.train
+    return callback.rows, seconds[0]
 
 
 def act(model, obs):

@@ -5,11 +5,12 @@
 use gym::{VideoSpec, VideoWriter};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
+use std::time::Instant;
 
 use crate::algo;
 use crate::args::{TrainArgs, device_name};
 use crate::protocol;
-use crate::run::{self, Checkpoints, Lock, Manifest, Progress, RunDir, signals};
+use crate::run::{self, Checkpoints, Lock, Manifest, Progress, RunDir, WallBreakdown, seconds_since, signals};
 use crate::{Result, SuiteError};
 
 /// Run (or resume) one training run, holding its directory's lock; returns the final
@@ -51,6 +52,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
                 repeat,
                 wall_s: run.wall_s(),
             };
+            let started = Instant::now();
             let mut actor = algo.actor(progress.agent_step);
             let mean = protocol::evaluate(
                 actor.as_mut(),
@@ -62,14 +64,18 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
                 video,
             )?;
             drop(actor);
+            progress.wall.evaluation_s += seconds_since(started);
             progress.evals_done = env_step / args.eval_every + 1;
             report_evaluation(&bar, args, env_step, mean);
             if progress.agent_step >= budget {
                 break mean;
             }
             (progress.eval_rows, progress.train_rows) = run.rows();
+            let started = Instant::now();
+            // This checkpoint's own time reaches the next one's counters, as it reaches wall_s.
             progress.wall_s = run.wall_s();
             signals::checkpoint(env_step, || checkpoints.save(&progress, |dir| algo.save(dir)))?;
+            progress.wall.checkpoint_s += seconds_since(started);
             algo.reseed(protocol::rng_seed(args.seed, progress.evals_done))?;
         }
         let next_eval = (progress.evals_done * args.eval_every).div_ceil(repeat);
@@ -77,8 +83,9 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
         bar.set_position(progress.agent_step * repeat);
     };
     bar.finish();
+    report_wall(&bar, args, &progress.wall, run.wall_s());
     signals::finishing(|| {
-        run.finish(&mut manifest)?;
+        run.finish(&mut manifest, &progress.wall)?;
         checkpoints.remove();
         Ok(final_return)
     })
@@ -151,6 +158,12 @@ fn report_evaluation(bar: &ProgressBar, args: &TrainArgs, env_step: u64, mean: f
             args.env_steps
         );
     }
+}
+
+/// Where the run's time went (the manifest keeps the same numbers).
+fn report_wall(bar: &ProgressBar, args: &TrainArgs, wall: &WallBreakdown, total_s: f64) {
+    let line = format!("{} {} seed {}: {}", args.task, args.algo.name(), args.seed, wall.summary(total_s));
+    if bar.is_hidden() { eprintln!("{line}") } else { bar.println(line) }
 }
 
 /// The evaluation envs: min(eval_envs, eval_episodes) of them, reset to each episode's seed.

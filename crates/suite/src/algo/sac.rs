@@ -3,6 +3,7 @@
 //! python/tdmpc_bench/sac.py, which only builds, trains, queries, saves and loads the model.
 
 use std::path::Path;
+use std::time::Instant;
 
 use gym::{ActionRepeat, Env, PyEnv};
 use pyo3::exceptions::PyRuntimeError;
@@ -12,7 +13,7 @@ use serde_json::{Map, Value, json};
 use crate::algo::{Algorithm, box_action_dim};
 use crate::args::TrainArgs;
 use crate::protocol::{self, Actor};
-use crate::run::{Progress, RunDir, TrainRow};
+use crate::run::{Progress, RunDir, TrainRow, seconds_since};
 use crate::{Result, SuiteError, py_err};
 
 const MODULE: &str = "tdmpc_bench.sac";
@@ -79,6 +80,10 @@ pub fn config(args: &TrainArgs) -> Result<Map<String, Value>> {
     Ok(config)
 }
 
+/// The losses sac.py's `learn` notes at a finished episode: critic, actor (None before the
+/// first update), and SB3's update count.
+type EpisodeLosses = (Option<f64>, Option<f64>, u64);
+
 /// A finished training episode, as the handle saw it.
 #[derive(Debug, Clone, Copy)]
 struct EpisodeEnd {
@@ -98,11 +103,13 @@ struct EnvHandle {
     agent_step: u64,
     current: (f64, u64),
     finished: Vec<EpisodeEnd>,
+    /// Seconds in the env's resets and steps since train_until last took them.
+    env_s: f64,
 }
 
 impl EnvHandle {
     fn new(env: ActionRepeat<PyEnv>, seed: u64) -> Self {
-        EnvHandle { env, seed, episodes: 0, agent_step: 0, current: (0.0, 0), finished: Vec::new() }
+        EnvHandle { env, seed, episodes: 0, agent_step: 0, current: (0.0, 0), finished: Vec::new(), env_s: 0.0 }
     }
 }
 
@@ -112,12 +119,16 @@ impl EnvHandle {
         let seed = protocol::train_episode_seed(self.seed, self.episodes);
         self.episodes += 1;
         self.current = (0.0, 0);
+        let started = Instant::now();
         let (obs, _) = self.env.reset(seed).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        self.env_s += seconds_since(started);
         Ok(obs)
     }
 
     fn step(&mut self, action: Vec<f32>) -> PyResult<(Vec<f32>, f64, bool, bool)> {
+        let started = Instant::now();
         let step = self.env.step(&action).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        self.env_s += seconds_since(started);
         self.agent_step += 1;
         self.current = (self.current.0 + step.reward, self.current.1 + 1);
         if step.done() {
@@ -207,11 +218,16 @@ impl Algorithm for Sac {
     fn train_until(&mut self, until: u64, progress: &mut Progress, run: &mut RunDir) -> Result<()> {
         let until = until.min(self.budget);
         Python::attach(|py| {
-            let losses: Vec<(Option<f64>, Option<f64>, u64)> = sac_module(py)?
+            let started = Instant::now();
+            let (losses, update_s): (Vec<EpisodeLosses>, f64) = sac_module(py)?
                 .call_method1("learn", (self.model.bind(py), until.saturating_sub(progress.agent_step)))
                 .and_then(|l| l.extract())
                 .map_err(py_err(py, "SAC learn"))?;
             let mut handle = self.handle.borrow_mut(py);
+            let env_s = std::mem::take(&mut handle.env_s);
+            progress.wall.env_s += env_s;
+            progress.wall.update_s += update_s;
+            progress.wall.act_s += (seconds_since(started) - env_s - update_s).max(0.0);
             for (i, end) in std::mem::take(&mut handle.finished).iter().enumerate() {
                 let (critic, actor, n_updates) = losses.get(i).copied().unwrap_or((None, None, self.updates_so_far));
                 let updates = n_updates.saturating_sub(self.updates_so_far) as usize;

@@ -5,6 +5,7 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::time::Instant;
 
 use gym::{ActionRepeat, Env, PyEnv, TaskId};
 use serde_json::{Map, Value, json};
@@ -14,7 +15,7 @@ use tdmpc::{Config, Episode, ObsShape, PlanState, Replay, TdMpc, UpdateStats};
 use crate::algo::{Algorithm, box_action_dim};
 use crate::args::TrainArgs;
 use crate::protocol::{self, Actor};
-use crate::run::{Progress, RunDir, TrainRow};
+use crate::run::{Progress, RunDir, TrainRow, seconds_since};
 use crate::{Result, SuiteError};
 
 /// The reference's defaults for the task, then the overrides, checked as a whole.
@@ -136,7 +137,9 @@ impl Algorithm for Tdmpc {
             } else {
                 0
             };
+            let started = Instant::now();
             let losses = mean_stats((0..updates).map(|_| self.agent.update(&mut self.replay)));
+            progress.wall.update_s += seconds_since(started);
             run.append_train(&TrainRow {
                 episode: progress.episodes,
                 env_step: progress.agent_step * self.cfg.action_repeat as u64,
@@ -228,20 +231,26 @@ fn collect_episode(
     budget: u64,
 ) -> Result<(Episode, f64)> {
     let episode_seed = protocol::train_episode_seed(seed, progress.episodes);
+    let started = Instant::now();
     let (obs, _) = env.reset(episode_seed)?;
+    progress.wall.env_s += seconds_since(started);
     let action_dim = env.action_space().flat_dim() as i64;
     let mut episode = Episode { obs, ..Episode::default() };
     let mut current = episode.obs.clone();
     let mut state = [PlanState::new(episode_seed)];
     let mut ret = 0.0;
     loop {
+        let started = Instant::now();
         let action: Vec<f32> = if progress.agent_step < cfg.seed_steps as u64 {
             Vec::try_from(Tensor::rand([action_dim], (Kind::Float, Device::Cpu)) * 2.0 - 1.0)?
         } else {
             let obs = Tensor::from_slice(&current).unsqueeze(0);
             Vec::try_from(agent.act(&obs, &mut state, progress.agent_step as usize, true).action.reshape([-1]))?
         };
+        let acted = Instant::now();
+        progress.wall.act_s += seconds_since(started);
         let step = env.step(&action)?;
+        progress.wall.env_s += seconds_since(acted);
         progress.agent_step += 1;
         ret += step.reward;
         episode.actions.extend_from_slice(&action);

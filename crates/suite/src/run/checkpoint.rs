@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::run::write_atomic;
+use crate::run::{WallBreakdown, write_atomic};
 use crate::{Result, SuiteError};
 
 /// Where a run stands at a checkpoint, whatever the algorithm.
@@ -24,6 +24,9 @@ pub struct Progress {
     pub train_rows: usize,
     /// Wall-clock seconds the run had taken.
     pub wall_s: f64,
+    /// Those seconds by phase (absent from checkpoints written before it existed).
+    #[serde(default)]
+    pub wall: WallBreakdown,
 }
 
 /// The checkpoints of one run directory.
@@ -142,5 +145,12 @@ mod tests {
         checkpoints.remove();
         assert!(!dir.join("checkpoint").exists());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_checkpoint_from_before_the_wall_breakdown_resumes_with_zeros() {
+        let old = r#"{"agent_step":5,"episodes":1,"evals_done":1,"eval_rows":10,"train_rows":1,"wall_s":2.5}"#;
+        let progress: Progress = serde_json::from_str(old).unwrap();
+        assert_eq!((progress.agent_step, progress.wall_s, progress.wall), (5, 2.5, WallBreakdown::default()));
     }
 }

@@ -9,6 +9,7 @@ mod lock;
 mod manifest;
 mod rows;
 pub mod signals;
+mod wall;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -17,6 +18,7 @@ pub use checkpoint::{Checkpoints, Progress};
 pub use lock::Lock;
 pub use manifest::{Identity, Manifest};
 pub use rows::{CsvLog, EvalRow, Row, RunKey, TrainRow, read};
+pub use wall::{WallBreakdown, seconds_since};
 
 use crate::{Result, SuiteError};
 
@@ -147,10 +149,11 @@ impl RunDir {
         self.train.append(row)
     }
 
-    /// Record the end in the manifest, then mark the run done.
-    pub fn finish(&self, manifest: &mut Manifest) -> Result<()> {
+    /// Record the end and the wall time by phase in the manifest, then mark the run done.
+    pub fn finish(&self, manifest: &mut Manifest, wall: &WallBreakdown) -> Result<()> {
         manifest.finished_unix_s = Some(unix_seconds());
         manifest.wall_s = Some(self.wall_s());
+        manifest.sections.insert("wall_breakdown_s".into(), wall.to_json(self.wall_s()));
         manifest.write(&self.path)?;
         write_atomic(&self.path.join(DONE), b"")
     }
