@@ -113,7 +113,7 @@ impl TdMpc {
         let to = |t: &Tensor| t.to_device(self.device);
         // Products run in the update kind; losses are taken in f32.
         let batch = Sequences {
-            obs: self.augmented(&to(&sampled.obs)).to_kind(kind),
+            obs: to(&self.augmented(&sampled.obs, kind)),
             action: to(&sampled.action).to_kind(kind),
             reward: to(&sampled.reward),
             terminal: to(&sampled.terminal),
@@ -169,12 +169,11 @@ impl TdMpc {
 
     /// Pixel observations [H + 1, B, obs] randomly shifted, each image by its own offset (the
     /// reference augments o_0 and every next observation, targets included); state ones as
-    /// they are.
-    fn augmented(&self, obs: &Tensor) -> Tensor {
-        let Some([c, h, w]) = self.obs.image() else { return obs.shallow_clone() };
+    /// they are; both in `kind`.
+    fn augmented(&self, obs: &Tensor, kind: Kind) -> Tensor {
+        let Some([c, h, w]) = self.obs.image() else { return obs.to_kind(kind) };
         let size = obs.size();
-        let images = obs.to_kind(Kind::Float).reshape([-1, c, h, w]);
-        augment::random_shift(&images, augment::pad_for(h)).reshape(size)
+        augment::random_shift(&obs.reshape([-1, c, h, w]), augment::pad_for(h), kind).reshape(size)
     }
 
     /// One step of pi's optimiser on the policy loss over the latents `zs` [H + 1, B, latent]

@@ -6,29 +6,106 @@
 
 use tch::{Device, Kind, Tensor};
 
+use crate::kernels::{elements, elements_mut};
+
 /// The reference's pad: img_size / 21 (4 for 84 x 84).
 pub fn pad_for(side: i64) -> i64 {
     side / 21
 }
 
-/// `images` [n, C, H, W] (f32), each shifted by its own random offset.
-pub fn random_shift(images: &Tensor, pad: i64) -> Tensor {
-    let size = images.size();
-    let (n, h, w) = (size[0], size[2], size[3]);
-    if pad == 0 {
-        return images.shallow_clone();
-    }
-    let padded = images.replication_pad2d([pad, pad, pad, pad]);
-    // (dy, dx) per image; each image cut from its padded copy in place (an index tensor the
-    // size of the batch, as gather takes, would be several times the images' size).
+/// `images` [n, C, H, W] (uint8, on the CPU), each shifted by its own random offset, as `kind`
+/// (f32 or bf16, in which the pixel values 0..=255 are exact; another kind is cast from f32).
+/// One pass from the stored bytes to the update's kind: shifting in f32 through libtorch's
+/// replication pad took four passes over the batch, about 340 ms of a 1 s pixel update.
+pub fn random_shift(images: &Tensor, pad: i64, kind: Kind) -> Tensor {
+    // (dy, dx) per image, each in 0..=2 pad: the image's top-left corner in its padded copy.
+    let n = images.size()[0];
     let offsets = Vec::<i64>::try_from(Tensor::randint(2 * pad + 1, [n * 2], (Kind::Int64, Device::Cpu)))
         .unwrap_or_else(|_| vec![pad; 2 * n as usize]);
-    let shifted = images.empty_like();
-    for (i, offset) in offsets.chunks(2).enumerate() {
-        let source = padded.get(i as i64).narrow(1, offset[0], h).narrow(2, offset[1], w);
-        shifted.get(i as i64).copy_(&source);
+    shift(images, &offsets, pad, kind)
+}
+
+/// `images` shifted as [`random_shift`] does, image i at offset (offsets[2i], offsets[2i + 1]).
+fn shift(images: &Tensor, offsets: &[i64], pad: i64, kind: Kind) -> Tensor {
+    let images = images.to_device(Device::Cpu).to_kind(Kind::Uint8).contiguous();
+    let size = images.size();
+    let shape = Shape { planes: size[1] as usize, h: size[2] as usize, w: size[3] as usize, pad: pad as usize };
+    let out_kind = if kind == Kind::BFloat16 { Kind::BFloat16 } else { Kind::Float };
+    let shifted = Tensor::empty(&size, (out_kind, Device::Cpu));
+    if shifted.numel() == 0 {
+        return shifted.to_kind(kind);
     }
-    shifted
+    // SAFETY: `images` is a contiguous uint8 CPU tensor and `shifted` a new contiguous one of
+    // the same shape in `out_kind`, written here only.
+    unsafe {
+        let src = elements::<u8>(&images);
+        match out_kind {
+            Kind::BFloat16 => shift_into(src, elements_mut::<Bf16Bits>(&shifted), offsets, shape),
+            _ => shift_into(src, elements_mut::<f32>(&shifted), offsets, shape),
+        }
+    }
+    if out_kind == kind { shifted } else { shifted.to_kind(kind) }
+}
+
+/// One image's planes (its channels), their side lengths, and the pad.
+#[derive(Debug, Clone, Copy)]
+struct Shape {
+    planes: usize,
+    h: usize,
+    w: usize,
+    pad: usize,
+}
+
+/// A pixel value as the update computes with it.
+trait Pixel: Copy {
+    fn from_byte(b: u8) -> Self;
+}
+
+impl Pixel for f32 {
+    #[inline(always)]
+    fn from_byte(b: u8) -> Self {
+        f32::from(b)
+    }
+}
+
+/// A bf16 as its bits: a byte's value as f32 has only zeros in the half bf16 drops.
+#[derive(Debug, Clone, Copy)]
+#[repr(transparent)]
+struct Bf16Bits(u16);
+
+impl Pixel for Bf16Bits {
+    #[inline(always)]
+    fn from_byte(b: u8) -> Self {
+        Bf16Bits((f32::from(b).to_bits() >> 16) as u16)
+    }
+}
+
+/// Each image of `src` cut from its edge-padded copy at its (dy, dx) into `dst`: output pixel
+/// (y, x) is input pixel (y + dy - pad, x + dx - pad), clamped to the image.
+fn shift_into<P: Pixel>(src: &[u8], dst: &mut [P], offsets: &[i64], shape: Shape) {
+    let Shape { planes, h, w, pad } = shape;
+    let image = planes * h * w;
+    let images = src.chunks_exact(image).zip(dst.chunks_exact_mut(image)).zip(offsets.chunks_exact(2));
+    for ((src, dst), offset) in images {
+        let (dy, dx) = (offset[0] as usize, offset[1] as usize);
+        // Columns whose source lies left of the image, and right of it; the rest is one run.
+        let left = pad.saturating_sub(dx).min(w);
+        let right = dx.saturating_sub(pad).min(w - left);
+        for (src, dst) in src.chunks_exact(h * w).zip(dst.chunks_exact_mut(h * w)) {
+            for (y, out) in dst.chunks_exact_mut(w).enumerate() {
+                let row = &src[(y + dy).saturating_sub(pad).min(h - 1) * w..][..w];
+                let (first, last) = (P::from_byte(row[0]), P::from_byte(row[w - 1]));
+                let (head, rest) = out.split_at_mut(left);
+                let (middle, tail) = rest.split_at_mut(w - left - right);
+                head.fill(first);
+                let start = (left + dx).saturating_sub(pad);
+                for (o, b) in middle.iter_mut().zip(&row[start..]) {
+                    *o = P::from_byte(*b);
+                }
+                tail.fill(last);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -39,29 +116,54 @@ mod tests {
     fn shifts_stay_within_the_pad_and_copy_the_edge() {
         tch::manual_seed(4);
         let (n, side, pad) = (64, 12, 2);
-        // Every pixel tells where it is: 100 * row + column.
-        let grid = (Tensor::arange(side, (Kind::Float, Device::Cpu)).unsqueeze(1) * 100.0
-            + Tensor::arange(side, (Kind::Float, Device::Cpu)).unsqueeze(0))
+        // Every pixel tells where it is: 16 * row + column (below 256, a byte).
+        let grid = (Tensor::arange(side, (Kind::Int64, Device::Cpu)).unsqueeze(1) * 16
+            + Tensor::arange(side, (Kind::Int64, Device::Cpu)).unsqueeze(0))
+        .to_kind(Kind::Uint8)
         .view([1, 1, side, side])
         .expand([n, 2, side, side], false)
         .contiguous();
-        let shifted = random_shift(&grid, pad);
-        assert_eq!(shifted.size(), grid.size());
+        let shifted = random_shift(&grid, pad, Kind::Float);
+        assert_eq!((shifted.size(), shifted.kind()), (grid.size(), Kind::Float));
         let mut offsets = std::collections::BTreeSet::new();
         for i in 0..n {
             let image = shifted.get(i);
             assert!(image.get(0).equal(&image.get(1)), "one shift per image, all its channels alike");
             // The centre pixel moved by (dy, dx) in -pad..=pad; the image is the grid shifted, edge copied.
             let centre = image.get(0).get(side / 2).get(side / 2).double_value(&[]) as i64;
-            let (dy, dx) = (centre / 100 - side / 2, centre % 100 - side / 2);
+            let (dy, dx) = (centre / 16 - side / 2, centre % 16 - side / 2);
             assert!(dy.abs() <= pad && dx.abs() <= pad, "shift ({dy}, {dx})");
-            for (r, c) in [(0, 0), (side - 1, side - 1), (3, 7)] {
-                let expected = (r + dy).clamp(0, side - 1) * 100 + (c + dx).clamp(0, side - 1);
+            for (r, c) in [(0, 0), (side - 1, side - 1), (3, 7), (side - 1, 0)] {
+                let expected = (r + dy).clamp(0, side - 1) * 16 + (c + dx).clamp(0, side - 1);
                 assert_eq!(image.get(0).get(r).get(c).double_value(&[]) as i64, expected);
             }
             offsets.insert((dy, dx));
         }
         assert!(offsets.len() > 10, "offsets are drawn per image: {offsets:?}");
         assert_eq!(pad_for(84), 4, "the reference's pad for 84 x 84");
+    }
+
+    /// The reference's construction in libtorch operations: replicate-pad in f32, then cut.
+    fn by_libtorch(images: &Tensor, offsets: &[i64], pad: i64) -> Tensor {
+        let (n, h, w) = (images.size()[0], images.size()[2], images.size()[3]);
+        let padded = images.to_kind(Kind::Float).replication_pad2d([pad, pad, pad, pad]);
+        let cut: Vec<Tensor> = (0..n as usize)
+            .map(|i| padded.get(i as i64).narrow(1, offsets[2 * i], h).narrow(2, offsets[2 * i + 1], w))
+            .collect();
+        Tensor::stack(&cut, 0)
+    }
+
+    #[test]
+    fn the_shift_equals_libtorchs_pad_and_cut_in_f32_and_bf16() {
+        let (n, pad) = (81, pad_for(84));
+        let images = Tensor::randint(256, [n, 9, 84, 84], (Kind::Uint8, Device::Cpu));
+        // Every (dy, dx) in 0..=2 pad, once each.
+        let offsets: Vec<i64> = (0..n).flat_map(|i| [i / (2 * pad + 1), i % (2 * pad + 1)]).collect();
+        let want = by_libtorch(&images, &offsets, pad);
+        for kind in [Kind::Float, Kind::BFloat16] {
+            let ours = shift(&images, &offsets, pad, kind);
+            assert_eq!(ours.kind(), kind);
+            assert!(ours.to_kind(Kind::Float).equal(&want), "{kind:?}: bit for bit");
+        }
     }
 }

@@ -21,29 +21,30 @@ fn fits(x: &Tensor) -> bool {
     x.device() == Device::Cpu && x.kind() == Kind::BFloat16 && x.is_contiguous()
 }
 
-/// `t`'s elements as their bf16 bit patterns.
+/// `t`'s elements (a bf16's as its bits, u16).
 ///
 /// # Safety
-/// `t` must fit the kernels ([`fits`]), and nothing may write to it while the slice lives.
-unsafe fn bits(t: &Tensor) -> &[u16] {
+/// `t` must be a contiguous CPU tensor whose elements are `T`s, and nothing may write to it
+/// while the slice lives.
+pub(crate) unsafe fn elements<T>(t: &Tensor) -> &[T] {
     if t.numel() == 0 {
         return &[]; // an empty tensor's data_ptr may be null
     }
-    // SAFETY: by the contract, numel bf16 values lie contiguously at data_ptr.
-    unsafe { std::slice::from_raw_parts(t.data_ptr().cast::<u16>(), t.numel()) }
+    // SAFETY: by the contract, numel values of T lie contiguously at data_ptr.
+    unsafe { std::slice::from_raw_parts(t.data_ptr().cast::<T>(), t.numel()) }
 }
 
-/// As [`bits`], writable.
+/// As [`elements`], writable.
 ///
 /// # Safety
-/// `t` must fit the kernels ([`fits`]), and nothing else may touch it while the slice lives.
+/// As [`elements`], and the slice must be the only access to `t` while it lives.
 #[allow(clippy::mut_from_ref)] // the tensor's storage is libtorch's, not borrowed from `t`
-unsafe fn bits_mut(t: &Tensor) -> &mut [u16] {
+pub(crate) unsafe fn elements_mut<T>(t: &Tensor) -> &mut [T] {
     if t.numel() == 0 {
         return &mut []; // an empty tensor's data_ptr may be null
     }
-    // SAFETY: as in `bits`, and by the contract the slice is the only access.
-    unsafe { std::slice::from_raw_parts_mut(t.data_ptr().cast::<u16>(), t.numel()) }
+    // SAFETY: as in `elements`, and by the contract the slice is the only access.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr().cast::<T>(), t.numel()) }
 }
 
 /// `f(x)` computed in place when `x` is a contiguous bf16 CPU tensor that needs no gradient;
@@ -58,7 +59,7 @@ pub unsafe fn in_place(f: Activation, x: Tensor) -> Result<Tensor, Tensor> {
         return Err(x);
     }
     // SAFETY: x fits, and by the contract nothing else touches its memory meanwhile.
-    let data = unsafe { bits_mut(&x) };
+    let data = unsafe { elements_mut::<u16>(&x) };
     match f {
         Activation::Elu => map_in_place::<Elu>(data),
         Activation::Tanh => map_in_place::<Tanh>(data),
@@ -82,7 +83,7 @@ pub unsafe fn mul_in_place(x: Tensor, y: &Tensor) -> Tensor {
         return x;
     }
     // SAFETY: both fit; x is ours alone by the contract, and y is only read.
-    let (data, by) = unsafe { (bits_mut(&x), bits(y)) };
+    let (data, by) = unsafe { (elements_mut::<u16>(&x), elements::<u16>(y)) };
     mul_into::<u16>(data, by);
     x
 }
@@ -97,7 +98,8 @@ pub fn with_derivative(f: Activation, x: &Tensor) -> Option<(Tensor, Tensor)> {
     let (value, derivative) = (x.empty_like(), x.empty_like());
     // SAFETY: all three fit (empty_like of a contiguous tensor is contiguous); x is only
     // read, and the two new tensors are ours alone.
-    let (input, out, slope) = unsafe { (bits(x), bits_mut(&value), bits_mut(&derivative)) };
+    let (input, out, slope) =
+        unsafe { (elements::<u16>(x), elements_mut::<u16>(&value), elements_mut::<u16>(&derivative)) };
     match f {
         Activation::Elu => map_with_derivative::<Elu>(input, out, slope),
         Activation::Tanh => map_with_derivative::<Tanh>(input, out, slope),

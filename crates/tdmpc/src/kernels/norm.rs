@@ -4,7 +4,7 @@
 
 use tch::{Device, Kind, Tensor};
 
-use super::{Element, Pointwise, Tanh, madd};
+use super::{Element, Pointwise, Tanh, elements, elements_mut, madd};
 
 /// LayerNorm's epsilon (PyTorch's default, the reference's nn.LayerNorm).
 const EPS: f32 = 1e-5;
@@ -12,32 +12,6 @@ const EPS: f32 = 1e-5;
 /// Whether `t` is a contiguous CPU tensor of `kind`.
 fn fits(t: &Tensor, kind: Kind) -> bool {
     t.device() == Device::Cpu && t.kind() == kind && t.is_contiguous()
-}
-
-/// `t`'s elements.
-///
-/// # Safety
-/// `t` must be a contiguous CPU tensor of E's kind, and nothing may write to it while the
-/// slice lives.
-unsafe fn elements<E: Element>(t: &Tensor) -> &[E] {
-    if t.numel() == 0 {
-        return &[]; // an empty tensor's data_ptr may be null
-    }
-    // SAFETY: by the contract, numel values of E lie contiguously at data_ptr.
-    unsafe { std::slice::from_raw_parts(t.data_ptr().cast::<E>(), t.numel()) }
-}
-
-/// As [`elements`], writable.
-///
-/// # Safety
-/// As [`elements`], and the slice must be the only access to `t` while it lives.
-#[allow(clippy::mut_from_ref)] // the tensor's storage is libtorch's, not borrowed from `t`
-unsafe fn elements_mut<E: Element>(t: &Tensor) -> &mut [E] {
-    if t.numel() == 0 {
-        return &mut [];
-    }
-    // SAFETY: as in `elements`, and by the contract the slice is the only access.
-    unsafe { std::slice::from_raw_parts_mut(t.data_ptr().cast::<E>(), t.numel()) }
 }
 
 /// sum_i f(a_i, b_i), in 16 running sums (so that the loop vectorises) added at the end.
