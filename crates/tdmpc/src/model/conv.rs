@@ -1,5 +1,6 @@
 //! h from pixels, as the TD-MPC reference builds it (nicklashansen/tdmpc,
-//! src/algorithm/helper.py `enc`): the image divided by 255, four convolutions without padding
+//! src/algorithm/helper.py `enc`): the image divided by 255 (here folded into the first
+//! convolution's weights), four convolutions without padding
 //! (7x7 stride 2, then 5x5, 3x3 and 3x3, stride 2; `num_channels` each), ReLU after each, then
 //! one linear layer to the latent. Orthogonal weights (gain sqrt 2 for the convolutions, ReLU's,
 //! 1 for the linear layer) and zero biases, as its `orthogonal_init`.
@@ -42,13 +43,16 @@ fn channels_last(x: &Tensor) -> Tensor {
 }
 
 impl Conv {
-    fn forward(&self, x: &Tensor) -> Tensor {
+    /// ReLU(conv(x * scale)), the scale folded into the weights: conv(x * s, W) = conv(x, s W).
+    fn forward(&self, x: &Tensor, scale: f64) -> Tensor {
+        let w = if scale == 1.0 { self.w.shallow_clone() } else { &self.w * scale };
         let (w, b) = if x.kind() == self.w.kind() {
-            (self.w.shallow_clone(), self.b.shallow_clone())
+            (w, self.b.shallow_clone())
         } else {
-            (self.w.to_kind(x.kind()), self.b.to_kind(x.kind()))
+            (w.to_kind(x.kind()), self.b.to_kind(x.kind()))
         };
-        x.conv2d(&channels_last(&w), Some(&b), [self.stride, self.stride], [0, 0], [1, 1], 1).relu()
+        // In place: the convolution's backward needs its input, not its output.
+        x.conv2d(&channels_last(&w), Some(&b), [self.stride, self.stride], [0, 0], [1, 1], 1).relu_()
     }
 
     fn map(&self, f: &impl Fn(&Tensor) -> Tensor) -> Self {
@@ -110,9 +114,11 @@ impl ConvEncoder {
 
     pub fn forward(&self, obs: &Tensor) -> Tensor {
         let [c, h, w] = self.image;
-        let mut x = channels_last(&(obs.reshape([-1, c, h, w]) / 255.0));
-        for conv in &self.convs {
-            x = conv.forward(&x);
+        let mut x = channels_last(&obs.reshape([-1, c, h, w]));
+        for (i, conv) in self.convs.iter().enumerate() {
+            // The reference's obs / 255, in the first convolution's weights: a pass over the
+            // images fewer (an eighth of the pixel update's time as a division of its own).
+            x = conv.forward(&x, if i == 0 { 1.0 / 255.0 } else { 1.0 });
         }
         self.linear.forward(&x.flatten(1, -1))
     }
@@ -166,5 +172,21 @@ mod tests {
         let obs = Tensor::randint(256, [2, 9 * 84 * 84], (Kind::Float, tch::Device::Cpu));
         assert_eq!(enc.forward(&obs).size(), vec![2, 50]);
         assert_eq!(enc.parameters().len(), 10);
+    }
+
+    #[test]
+    fn the_division_folded_into_the_weights_computes_the_references_encoder() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let enc = ConvEncoder::new(&vs.root(), [9, 84, 84], 32, 50).unwrap();
+        let obs = Tensor::randint(256, [3, 9 * 84 * 84], (Kind::Float, tch::Device::Cpu));
+        // As helper.py `enc` runs it: obs / 255, then each convolution and its ReLU.
+        let mut x = obs.reshape([-1, 9, 84, 84]) / 255.0;
+        for conv in &enc.convs {
+            x = x.conv2d(&conv.w, Some(&conv.b), [conv.stride, conv.stride], [0, 0], [1, 1], 1).relu();
+        }
+        let want = x.flatten(1, -1).linear(&enc.linear.w, Some(&enc.linear.b));
+        let error = f64::try_from((enc.forward(&obs) - &want).abs().max()).unwrap();
+        let scale = f64::try_from(want.abs().max()).unwrap();
+        assert!(error <= 1e-5 * scale, "{error} against values up to {scale}");
     }
 }
