@@ -40,8 +40,8 @@ fn shift(images: &Tensor, offsets: &[i64], pad: i64, kind: Kind) -> Tensor {
     unsafe {
         let src = elements::<u8>(&images);
         match out_kind {
-            Kind::BFloat16 => shift_into(src, elements_mut::<Bf16Bits>(&shifted), offsets, shape),
-            _ => shift_into(src, elements_mut::<f32>(&shifted), offsets, shape),
+            Kind::BFloat16 => shift_on_threads(src, elements_mut::<Bf16Bits>(&shifted), offsets, shape),
+            _ => shift_on_threads(src, elements_mut::<f32>(&shifted), offsets, shape),
         }
     }
     if out_kind == kind { shifted } else { shifted.to_kind(kind) }
@@ -78,6 +78,20 @@ impl Pixel for Bf16Bits {
     fn from_byte(b: u8) -> Self {
         Bf16Bits((f32::from(b).to_bits() >> 16) as u16)
     }
+}
+
+/// [`shift_into`] with the images shared out among libtorch's threads (the update's), each
+/// thread a run of whole images.
+fn shift_on_threads<P: Pixel + Send>(src: &[u8], dst: &mut [P], offsets: &[i64], shape: Shape) {
+    let image = shape.planes * shape.h * shape.w;
+    let images = offsets.len() / 2;
+    let per_thread = images.div_ceil((tch::get_num_threads().max(1) as usize).min(images.max(1)));
+    std::thread::scope(|scope| {
+        let shares = src.chunks(per_thread * image).zip(dst.chunks_mut(per_thread * image));
+        for ((src, dst), offsets) in shares.zip(offsets.chunks(per_thread * 2)) {
+            scope.spawn(move || shift_into(src, dst, offsets, shape));
+        }
+    });
 }
 
 /// Each image of `src` cut from its edge-padded copy at its (dy, dx) into `dst`: output pixel
