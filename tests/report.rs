@@ -142,7 +142,7 @@ fn published_curves_in_both_formats_join_the_report() {
     let result = bench(&[&args[..], &["--reference", reference.to_str().unwrap()]].concat());
     assert!(result.status.success(), "{}", text(&result));
     let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
-    assert!(summary.contains("published (mean, n; source)"), "{summary}");
+    assert!(summary.contains("published (mean [± std], n; source)"), "{summary}");
     assert!(summary.contains("| 860.0 (2; ") && summary.contains("| 900.0 (1; "), "{summary}");
 }
 
@@ -166,6 +166,37 @@ fn the_shipped_published_curves_join_the_report_beside_their_own_algorithm() {
     assert!(row("dmc:cartpole-swingup", "tdmpc").ends_with(tdmpc), "{summary}");
     let sac = "| 3.4 (3; nicklashansen/tdmpc2 (denisyarats/pytorch_sac, action repeat 2)) |";
     assert!(row("dmc:cartpole-swingup", "sac").ends_with(sac), "{summary}");
+}
+
+#[test]
+fn a_papers_table_entry_joins_the_report_as_mean_and_std() {
+    let dir = tempdir("report", "table");
+    let runs = dir.join("runs");
+    for seed in [1, 2] {
+        write_run(&runs, "dmc:cartpole-swingup@pixels", "tdmpc", seed, &[0, 100_000], &[100.0, 700.0]);
+    }
+    let out = dir.join("report");
+    let args = ["report", runs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--reps", "100"];
+    let result = bench(&[&args[..], &["--reference", "published"]].concat());
+    assert!(result.status.success(), "{}", text(&result));
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    // results/published/tdmpc-paper/table1-pixels.csv: 770 +- 70 over 10 runs at 100k, nothing at 0.
+    let table = "TD-MPC paper Table 1 (nicklashansen/tdmpc from 84x84 RGB x 3 frames, action repeat 8)";
+    let at = |step: &str| summary.lines().find(|l| l.contains(step)).unwrap_or_else(|| panic!("{step}: {summary}"));
+    assert!(at("| 100000 (final) |").ends_with(&format!("| 770.0 ± 70.0 (10; {table}) |")), "{summary}");
+    assert!(at("| tdmpc | 0 |").ends_with("| - |"), "{summary}");
+    assert!(out.join("curves_synthetic.png").is_file());
+
+    // A table without the task's row says which file and task.
+    let reference = dir.join("reference");
+    std::fs::create_dir_all(&reference).unwrap();
+    let table_of_another_task = "task,step,mean,std,runs\ndmc:cup-catch@pixels,100000,933,24,10\n";
+    std::fs::write(reference.join("cartpole-swingup@pixels.csv"), table_of_another_task).unwrap();
+    let result = bench(&[&args[..], &["--reference", reference.to_str().unwrap()]].concat());
+    assert!(!result.status.success());
+    let message = text(&result);
+    assert!(message.contains("no row of task dmc:cartpole-swingup@pixels"), "{message}");
+    assert!(!message.contains("Traceback"), "{message}");
 }
 
 #[test]

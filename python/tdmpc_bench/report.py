@@ -114,9 +114,9 @@ def _fmt(x, digits=1):
 def build(records, out, reps, seed, at_steps, published):
     """Write aggregate.csv, aggregate_tasks.csv, summary.md and the figures into `out`.
 
-    published: {task: [{"algo", "beside", "source", "made_with", "curve": {step: {seed: value}}}]}
-    from --reference, possibly empty; a curve is drawn beside our runs of the algorithm `beside`
-    (its own; TD-MPC for TD-MPC2).
+    published: {task: [{"algo", "beside", "source", "made_with", and "curve": {step: {seed: value}}
+    or "table": {step: (mean, std, runs)}}]} from --reference, possibly empty; each is drawn
+    beside our runs of the algorithm `beside` (its own; TD-MPC for TD-MPC2).
     Returns the list of files written.
     """
     os.makedirs(out, exist_ok=True)
@@ -251,6 +251,9 @@ def _figures(runs, per_task, across, improvement, published, reps, seed, out):
             # Only over the range our runs cover: the published curves may run longer.
             reach = max(st for (s, t, _), steps in runs.items() if (s, t) == (suite, task) for st in steps)
             for style, entry in _published_for(published, runs, suite, task):
+                if "table" in entry:
+                    _draw_table(ax, entry, reach)
+                    continue
                 ref = entry["curve"]
                 steps = [st for st in sorted(ref) if st <= reach]
                 # Marked where the source evaluated (Meta-World's: every 100k): the line between
@@ -308,6 +311,26 @@ def _published_for(published, runs, suite, task):
     return drawn
 
 
+def _draw_table(ax, entry, reach):
+    """A paper's table entries, which have no per-seed curve: the mean with a bar of one std."""
+    points = [(st, p) for st, p in sorted(entry["table"].items()) if st <= reach]
+    if not points:
+        return
+    runs = sorted({p[2] for _, p in points})
+    ax.errorbar([st for st, _ in points], [p[0] for _, p in points], yerr=[p[1] for _, p in points],
+                fmt="D", ms=5, mfc="none", capsize=3, color=_colour(entry["algo"]),
+                label=f"{_published_label(entry)} (mean ± std, n={'/'.join(map(str, runs))})")
+
+
+def _published_at(entry, step):
+    """The summary's published cell at `step`: mean (n; source), a table's mean ± std, or -."""
+    if "table" in entry:
+        point = entry["table"].get(step)
+        return f"{_fmt(point[0])} ± {_fmt(point[1])} ({point[2]}; {_provenance(entry)})" if point else "-"
+    ref = entry["curve"].get(step)
+    return f"{_fmt(float(np.mean(list(ref.values()))))} ({len(ref)}; {_provenance(entry)})" if ref else "-"
+
+
 def _published_label(entry):
     return f"{PUBLISHED_NAMES.get(entry['algo'], entry['algo'])} published, {_provenance(entry)}"
 
@@ -359,6 +382,9 @@ def _seed_curves(runs, published, suite, tasks, cols, rows_n, out):
                 ax.plot(x, [steps[st][seed][0] for st in x], color=_colour(algo), lw=1.2, alpha=0.8,
                         label=_label(algo) if i == 0 else None)
         for style, entry in _published_for(published, runs, suite, task):
+            if "table" in entry:
+                _draw_table(ax, entry, reach)
+                continue
             by_seed = defaultdict(dict)
             for st, seeds in entry["curve"].items():
                 for seed, v in seeds.items():
@@ -431,7 +457,7 @@ def _summary(runs, per_task, across, common, improvement, published, at_steps, r
         lines += [f"## {suite}", ""]
         header = "| task | algo | env step | n seeds | mean ± std | IQM | 95% CI (mean) |"
         if published:
-            header += " published (mean, n; source) |"
+            header += " published (mean [± std], n; source) |"
         lines += [header, "|" + "---|" * (header.count("|") - 1)]
         for (s, task, algo), steps in sorted(runs.items(), key=lambda kv: (kv[0][1], kv[0][2] != "tdmpc", kv[0][2])):
             if s != suite:
@@ -446,9 +472,7 @@ def _summary(runs, per_task, across, common, improvement, published, at_steps, r
                 if published:
                     # The first published curve of this algorithm (the index lists the paper's own first).
                     entry = next((e for e in published.get(task, []) if e["algo"] == _base(algo)), None)
-                    ref = entry["curve"].get(step) if entry else None
-                    row += (f" {_fmt(float(np.mean(list(ref.values()))))} ({len(ref)}; {_provenance(entry)}) |"
-                            if ref else " - |")
+                    row += f" {_published_at(entry, step) if entry else '-'} |"
                 lines.append(row)
         lines.append("")
         suite_rows = [r for r in across if r["suite"] == suite]
@@ -485,17 +509,39 @@ def _summary(runs, per_task, across, common, improvement, published, at_steps, r
     return path
 
 
-def read_published(path):
-    """A published curve file -> {step: {seed: value}}: the TD-MPC format (seed,step,return)
-    or the TD-MPC2 format (step,reward,seed or step,success,seed)."""
+class UserError(ValueError):
+    """A published file that cannot be read, with a message for the user: shown without a
+    traceback (see gym::python::to_error)."""
+
+
+def read_published(path, task):
+    """A published file -> {"curve": {step: {seed: value}}} for a learning curve (the TD-MPC
+    format seed,step,return or the TD-MPC2 format step,reward|success,seed), or
+    {"table": {step: (mean, std, runs)}} for a paper's table (task,step,mean,std,runs), of its
+    rows for `task`."""
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         columns = set(reader.fieldnames or [])
         value = next((c for c in ("return", "reward", "success") if c in columns), None)
-        if value is None or not {"step", "seed"} <= columns:
-            raise ValueError(f"{path}: expected columns seed,step,return or step,reward|success,seed; got {sorted(columns)}")
-        curve = defaultdict(dict)
-        for row in reader:
-            scale = 100.0 if value == "success" and float(row[value]) > 1.0 else 1.0  # TD-MPC2 success in %
-            curve[int(float(row["step"]))][row["seed"]] = float(row[value]) / scale
-    return dict(curve)
+        if {"task", "step", "mean", "std", "runs"} <= columns:
+            kind = "table"
+        elif value is not None and {"step", "seed"} <= columns:
+            kind = "curve"
+        else:
+            raise UserError(f"{path}: expected columns seed,step,return, step,reward|success,seed or "
+                            f"task,step,mean,std,runs; got {','.join(reader.fieldnames or [])}")
+        points = defaultdict(dict)
+        for line, row in enumerate(reader, start=2):
+            try:
+                step = int(float(row["step"]))
+                if kind == "table":
+                    if row["task"] == task:
+                        points[step] = (float(row["mean"]), float(row["std"]), int(row["runs"]))
+                    continue
+                scale = 100.0 if value == "success" and float(row[value]) > 1.0 else 1.0  # TD-MPC2 success in %
+                points[step][row["seed"]] = float(row[value]) / scale
+            except (TypeError, ValueError):
+                raise UserError(f"{path}, line {line}: not a number where one belongs: {row}") from None
+    if not points:
+        raise UserError(f"{path}: no row of task {task}" if kind == "table" else f"{path}: no rows")
+    return {kind: dict(points)}

@@ -200,14 +200,17 @@ pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Written> {
         let published = pyo3::types::PyDict::new(py);
         let read = |e| py_err(py, "reading a published curve")(e);
         for curve in &curves {
-            let points =
-                module.call_method1("read_published", (curve.path.to_string_lossy().to_string(),)).map_err(read)?;
-            let entry = pyo3::types::PyDict::new(py);
+            let path = curve.path.to_string_lossy().to_string();
+            // {"curve": ...} or {"table": ...}, completed into the entry report.py draws.
+            let entry = module
+                .call_method1("read_published", (path, &curve.task))
+                .map_err(read)?
+                .cast_into::<pyo3::types::PyDict>()
+                .map_err(|e| read(e.into()))?;
             for (k, v) in [("algo", &curve.algo), ("beside", &curve.beside), ("source", &curve.source)] {
                 entry.set_item(k, v).map_err(read)?;
             }
             entry.set_item("made_with", curve.made_with.as_deref()).map_err(read)?;
-            entry.set_item("curve", points).map_err(read)?;
             let list = match published.get_item(&curve.task).map_err(read)? {
                 Some(list) => list,
                 None => {

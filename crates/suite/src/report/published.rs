@@ -164,6 +164,7 @@ mod tests {
                 ("dmc:cartpole-swingup", "sac", "sac", "nicklashansen/tdmpc2"),
                 ("mw:reach-v3", "sac", "sac", "nicklashansen/tdmpc2"),
                 ("dmc:finger-spin@pixels", "tdmpc2", "tdmpc", "nicklashansen/tdmpc2"),
+                ("dmc:finger-spin@pixels", "tdmpc", "tdmpc", "TD-MPC paper Table 1"),
             ]
         );
         assert!(curves.iter().all(|c| c.path.exists()), "{curves:?}");
