@@ -9,7 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
 use std::time::Instant;
 
-use crate::algo;
+use crate::algo::{self, Stopped};
 use crate::args::{TrainArgs, device_name};
 use crate::protocol;
 use crate::run::{self, Checkpoints, Lock, Manifest, Progress, RunDir, WallBreakdown, seconds_since, signals};
@@ -82,8 +82,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
         }
         let next_eval = (progress.evals_done * args.eval_every).div_ceil(repeat).min(budget);
         let checkpoint_due = || last_checkpoint.elapsed() >= args.checkpoint_every;
-        algo.train_until(next_eval, &mut progress, &mut run, &checkpoint_due)?;
-        if progress.agent_step < next_eval {
+        if algo.train_until(next_eval, &mut progress, &mut run, &checkpoint_due)? == Stopped::ForCheckpoint {
             save_checkpoint(algo.as_mut(), &checkpoints, &mut progress, &mut run, repeat)?;
             last_checkpoint = Instant::now();
         }

@@ -28,15 +28,16 @@ pub trait Algorithm {
     /// Collect experience and learn until agent step `until` (an episode may run past it,
     /// never past the run's budget), with one train.csv row per finished training episode.
     /// An algorithm that reseeds at every episode (protocol::episode_rng_seed) may stop
-    /// earlier, at the end of an episode and its updates, once `checkpoint_due` says so: the
-    /// driver then checkpoints there. One that does not ignores it.
+    /// earlier, at the end of an episode and its updates, once `checkpoint_due` says so, and
+    /// returns [`Stopped::ForCheckpoint`]: the driver then checkpoints there. One that does
+    /// not ignores it.
     fn train_until(
         &mut self,
         until: u64,
         progress: &mut Progress,
         run: &mut RunDir,
         checkpoint_due: &dyn Fn() -> bool,
-    ) -> Result<()>;
+    ) -> Result<Stopped>;
     /// The policy as evaluation runs it (no exploration) at agent step `agent_step`.
     fn actor(&mut self, agent_step: u64) -> Box<dyn Actor + '_>;
     /// Write everything `load` needs into `dir` (the shared counters are the driver's).
@@ -47,6 +48,15 @@ pub trait Algorithm {
     /// checkpoint (protocol::rng_seed), so a resumed run draws what an uninterrupted one does;
     /// between evaluations only an algorithm that reseeds per episode checkpoints.
     fn reseed(&mut self, seed: i64) -> Result<()>;
+}
+
+/// Why [`Algorithm::train_until`] returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stopped {
+    /// At `until` (or the budget).
+    Reached,
+    /// Before `until`, at an episode's end, because a checkpoint was due.
+    ForCheckpoint,
 }
 
 /// The resolved hyperparameters of a run, building nothing: checks the overrides.

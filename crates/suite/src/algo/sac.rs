@@ -10,7 +10,7 @@ use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use serde_json::{Map, Value, json};
 
-use crate::algo::{Algorithm, box_action_dim};
+use crate::algo::{Algorithm, Stopped, box_action_dim};
 use crate::args::TrainArgs;
 use crate::protocol::{self, Actor};
 use crate::run::{Progress, RunDir, TrainRow, seconds_since};
@@ -222,7 +222,7 @@ impl Algorithm for Sac {
         progress: &mut Progress,
         run: &mut RunDir,
         _checkpoint_due: &dyn Fn() -> bool,
-    ) -> Result<()> {
+    ) -> Result<Stopped> {
         let until = until.min(self.budget);
         Python::attach(|py| {
             let started = Instant::now();
@@ -257,7 +257,8 @@ impl Algorithm for Sac {
             // taken no step yet: it is the next one a resumed run begins (with the same seed).
             let unstarted = u64::from(handle.current.1 == 0 && handle.episodes > 0);
             progress.episodes = handle.episodes - unstarted;
-            Ok(())
+            // SB3 learns to `until` or past it: SAC checkpoints only after evaluations.
+            Ok(Stopped::Reached)
         })
     }
 

@@ -12,7 +12,7 @@ use serde_json::{Map, Value, json};
 use tch::{Device, Kind, Tensor};
 use tdmpc::{Config, Episode, ObsShape, PlanState, Replay, TdMpc, UpdateStats};
 
-use crate::algo::{Algorithm, box_action_dim};
+use crate::algo::{Algorithm, Stopped, box_action_dim};
 use crate::args::TrainArgs;
 use crate::protocol::{self, Actor};
 use crate::run::{Progress, RunDir, TrainRow, seconds_since};
@@ -132,7 +132,7 @@ impl Algorithm for Tdmpc {
         progress: &mut Progress,
         run: &mut RunDir,
         checkpoint_due: &dyn Fn() -> bool,
-    ) -> Result<()> {
+    ) -> Result<Stopped> {
         while progress.agent_step < until {
             tch::manual_seed(protocol::episode_rng_seed(self.seed, progress.episodes));
             let (episode, ret) = self.collect_episode(progress)?;
@@ -164,11 +164,11 @@ impl Algorithm for Tdmpc {
                 ..TrainRow::of(run.key())
             })?;
             progress.episodes += 1;
-            if checkpoint_due() {
-                break;
+            if progress.agent_step < until && checkpoint_due() {
+                return Ok(Stopped::ForCheckpoint);
             }
         }
-        Ok(())
+        Ok(Stopped::Reached)
     }
 
     fn actor(&mut self, agent_step: u64) -> Box<dyn Actor + '_> {
