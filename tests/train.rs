@@ -197,6 +197,49 @@ fn a_run_killed_between_evaluations_resumes_from_the_checkpoint_there() {
     }
 }
 
+/// A run resumed on a machine where `auto` resolves otherwise (here: its manifest says the
+/// other precision, as if it had begun on another CPU) goes on in the precision it began with.
+#[test]
+fn a_resumed_run_keeps_the_precision_it_began_with() {
+    let dir = tempdir("precision-kept");
+    let (env_steps, eval_every, episodes) = (400, 200, 1);
+    let extra = ["--set", "seed_steps=200"];
+    let mut child = train(&dir, env_steps, eval_every, episodes, &extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill -9 at the checkpoint after the first evaluation.
+    let progress = dir.join("checkpoint/progress.json");
+    let start = Instant::now();
+    let evals_done = || -> Option<u64> {
+        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&progress).ok()?).ok()?["evals_done"]
+            .as_u64()
+    };
+    while evals_done() != Some(1) {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before it could be killed");
+        assert!(start.elapsed() < Duration::from_secs(300), "no checkpoint appeared");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let path = dir.join("manifest.json");
+    let read = || -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap() };
+    let mut began = read();
+    let here = began["precision"]["planning"].as_str().unwrap().to_string();
+    let other = if here == "bf16" { "fp32" } else { "bf16" };
+    began["precision"] = serde_json::json!({"planning": other, "update": other});
+    std::fs::write(&path, began.to_string()).unwrap();
+
+    let out = train(&dir, env_steps, eval_every, episodes, &extra).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(dir.join("done").exists());
+    assert_eq!(read()["precision"], serde_json::json!({"planning": other, "update": other}));
+    // bf16 where `auto` is fp32 is this CPU's slow path, and the run says so.
+    assert_eq!(stderr.contains("goes on in bf16"), other == "bf16", "{stderr}");
+}
+
 /// `command` run to its end with its output dropped.
 fn quietly(mut command: Command) -> std::process::ExitStatus {
     command.stdout(Stdio::null()).stderr(Stdio::null()).status().unwrap()

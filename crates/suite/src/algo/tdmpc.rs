@@ -10,12 +10,12 @@ use std::time::Instant;
 use gym::{ActionRepeat, Env, PyEnv, TaskId};
 use serde_json::{Map, Value, json};
 use tch::{Device, Kind, Tensor};
-use tdmpc::{Config, Episode, ObsShape, PlanState, Replay, TdMpc, UpdateStats};
+use tdmpc::{Config, Episode, ObsShape, PlanState, Precision, Replay, TdMpc, UpdateStats};
 
 use crate::algo::{Algorithm, Stopped, box_action_dim};
 use crate::args::TrainArgs;
 use crate::protocol::{self, Actor};
-use crate::run::{Progress, RunDir, TrainRow, seconds_since};
+use crate::run::{Manifest, Progress, RunDir, TrainRow, seconds_since};
 use crate::{Result, SuiteError};
 
 /// The reference's defaults for the task, then the overrides, checked as a whole.
@@ -63,7 +63,6 @@ impl std::io::Write for SharedBytes {
 /// A TD-MPC run: the agent, its replay buffer and its training env.
 pub struct Tdmpc {
     cfg: Config,
-    device: Device,
     agent: TdMpc,
     replay: Replay,
     env: ActionRepeat<PyEnv>,
@@ -89,11 +88,12 @@ impl Tdmpc {
         let budget = args.env_steps / cfg.action_repeat as u64;
         let stored = budget.min(1_000_000) as usize;
         tch::manual_seed(seed);
-        let agent = TdMpc::new(obs, action_dim, cfg.clone(), args.device)?;
+        let (precision, update_precision) = precisions(&cfg, args)?;
+        let agent = TdMpc::new(obs, action_dim, Config { precision, update_precision, ..cfg.clone() }, args.device)?;
         // T + 1 slots per episode: room for the steps plus one final observation per episode.
         let replay =
             Replay::new(stored + stored / 4 + 1_000, obs, action_dim, cfg.horizon, cfg.per_alpha, cfg.per_beta);
-        Ok(Tdmpc { cfg, device: args.device, agent, replay, env, seed: args.seed, budget, seeded: false })
+        Ok(Tdmpc { cfg, agent, replay, env, seed: args.seed, budget, seeded: false })
     }
 
     /// One training episode: uniform random actions until seed_steps, then the planner with
@@ -111,11 +111,12 @@ impl Algorithm for Tdmpc {
     fn sections(&self) -> Map<String, Value> {
         let kind = |k: Kind| if k == Kind::BFloat16 { "bf16" } else { "fp32" };
         let mut sections = Map::new();
+        let (planning, update) = self.agent.kinds();
         sections.insert(
             "precision".into(),
             json!({
-                "planning": kind(self.cfg.precision.resolve(self.device)),
-                "update": kind(self.cfg.update_precision.resolve(self.device)),
+                "planning": kind(planning),
+                "update": kind(update),
             }),
         );
         sections
@@ -231,6 +232,31 @@ impl Algorithm for Tdmpc {
 
 /// The file of a TD-MPC checkpoint: networks, optimisers, replay buffer and counters.
 const STATE: &str = "tdmpc.ot";
+
+/// The precisions the agent computes in. `auto` resolves by the machine (bf16 where it has
+/// fast bf16 products), but a resumed run keeps what it resolved to when it began (its
+/// manifest's `precision`), so that a run stopped on one kind of CPU goes on in the same
+/// arithmetic on another (a Slurm requeue onto other nodes, another workstation).
+fn precisions(cfg: &Config, args: &TrainArgs) -> Result<(Precision, Precision)> {
+    let began = Manifest::resumed_section(&args.out, "precision")?;
+    let kept = |precision: Precision, part: &str| {
+        let recorded = began.as_ref().and_then(|s| s.get(part)).and_then(Value::as_str).and_then(Precision::parse);
+        match (precision, recorded) {
+            (Precision::Auto, Some(recorded)) => recorded,
+            (precision, _) => precision,
+        }
+    };
+    let kept = (kept(cfg.precision, "planning"), kept(cfg.update_precision, "update"));
+    let slow = [kept.0, kept.1].contains(&Precision::Bf16) && Precision::Auto.resolve(args.device) != Kind::BFloat16;
+    if slow && began.is_some() {
+        eprintln!(
+            "note: {} began in bf16 (`auto` on a machine with fast bf16 products) and goes on in bf16, \
+             which this CPU (no AMX or AVX512-BF16) computes many times slower than fp32",
+            args.out.display()
+        );
+    }
+    Ok(kept)
+}
 
 /// One training episode of `agent` in `env` (see [`Tdmpc::collect_episode`]).
 fn collect_episode(

@@ -125,6 +125,12 @@ impl Manifest {
         Ok(Self::read(dir)?.map(|manifest| manifest.threads))
     }
 
+    /// The algorithm's section `name` of the run in `dir`, if it has started and wrote one
+    /// (e.g. the precision TD-MPC's `auto` resolved to, which a resumed run keeps).
+    pub fn resumed_section(dir: &Path, name: &str) -> Result<Option<Value>> {
+        Ok(Self::read(dir)?.and_then(|mut manifest| manifest.sections.remove(name)))
+    }
+
     pub fn write(&self, dir: &Path) -> Result<()> {
         let path = dir.join(super::MANIFEST);
         let text = serde_json::to_string_pretty(self)
