@@ -37,6 +37,24 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
     std::fs::create_dir_all(nan_runs.join("r")).unwrap();
     let nan_eval = std::fs::read_to_string(runs.join("dmc-cartpole-swingup/tdmpc/seed_1/eval.csv")).unwrap();
     std::fs::write(nan_runs.join("r/eval.csv"), nan_eval.replace(",500,", ",NaN,")).unwrap();
+    // Published tables beside the runs that cannot be drawn: one reference directory each.
+    let header = "task,step,mean,std,runs\n";
+    let tables: [(&str, &[u8]); 4] = [
+        ("negative-std", b"dmc:cartpole-swingup,1000,770,-70,10\n"),
+        ("nan-mean", b"dmc:cartpole-swingup,1000,nan,70,10\n"),
+        ("twice", b"dmc:cartpole-swingup,1000,770,70,10\ndmc:cartpole-swingup,1000,700,5,3\n"),
+        ("latin-1", b"dmc:cartpole-swingup,1000,770,70,10 \xb1\n"),
+    ];
+    for (name, rows) in tables {
+        std::fs::create_dir_all(dir.join(name)).unwrap();
+        std::fs::write(dir.join(name).join("cartpole-swingup.csv"), [header.as_bytes(), rows].concat()).unwrap();
+    }
+    let table = |name: &str| -> Vec<String> {
+        let reference = dir.join(name).to_string_lossy().to_string();
+        ["report", &runs.to_string_lossy(), "--reference", &reference, "--out", &dir.join("out").to_string_lossy()]
+            .map(String::from)
+            .to_vec()
+    };
     let bad_suite = dir.join("bad.toml");
     std::fs::write(&bad_suite, std::fs::read_to_string(&suite).unwrap().replace("env_steps", "env_stepz")).unwrap();
     let video_suite = dir.join("video.toml");
@@ -110,6 +128,10 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
             ],
             "missing",
         ),
+        (table("negative-std"), "line 2: expected finite numbers, std >= 0"),
+        (table("nan-mean"), "line 2: expected finite numbers"),
+        (table("twice"), "a second row of dmc:cartpole-swingup at step 1000"),
+        (table("latin-1"), "not a UTF-8 CSV file"),
         (
             vec!["check".into(), runs.into(), "--baseline".into(), runs.into(), "--tolerance".into(), "nan".into()],
             "is not a tolerance",

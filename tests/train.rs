@@ -168,33 +168,66 @@ fn a_run_killed_between_evaluations_resumes_from_the_checkpoint_there() {
     assert!(quietly(train(&whole, env_steps, eval_every, episodes, &extra)).success());
 
     let often = [&extra[..], &["--checkpoint-minutes", "0"]].concat();
-    let mut child = train(&killed, env_steps, eval_every, episodes, &often)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
     // Kill -9 once a checkpoint past the seeding's updates, before the second evaluation, is on disk.
-    let progress = killed.join("checkpoint/progress.json");
-    let read = || -> Option<serde_json::Value> { serde_json::from_str(&std::fs::read_to_string(&progress).ok()?).ok() };
-    let start = Instant::now();
-    while !read().is_some_and(|p| p["evals_done"] == 1 && p["train_rows"].as_u64() >= Some(3)) {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended before it could be killed");
-        assert!(start.elapsed() < Duration::from_secs(600), "no checkpoint between evaluations appeared");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
-    let saved = read().unwrap();
+    let saved = killed_at_checkpoint(train(&killed, env_steps, eval_every, episodes, &often), &killed, |p| {
+        p["evals_done"] == 1 && p["train_rows"].as_u64() >= Some(3)
+    });
     let train_rows = saved["train_rows"].as_u64().unwrap() as usize;
     assert!(
         csv_rows(&killed.join("train.csv")) > train_rows,
         "the checkpoint holds rows written before it (and a header)"
     );
     assert!(quietly(train(&killed, env_steps, eval_every, episodes, &often)).success());
-    for file in ["eval.csv", "train.csv"] {
-        let (a, b) = (without_wall(csv(&whole.join(file))), without_wall(csv(&killed.join(file))));
-        assert_eq!(a, b, "{file}: a run resumed between evaluations matches an uninterrupted one");
+    assert_same_rows(&whole, &killed);
+}
+
+/// Spawn `command`, training into `dir`, and kill -9 it once its checkpoint/progress.json
+/// satisfies `at`; that progress.
+fn killed_at_checkpoint(
+    mut command: Command,
+    dir: &Path,
+    at: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let mut child = command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let progress = dir.join("checkpoint/progress.json");
+    let read = || -> Option<serde_json::Value> { serde_json::from_str(&std::fs::read_to_string(&progress).ok()?).ok() };
+    let start = Instant::now();
+    while !read().is_some_and(|p| at(&p)) {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before it could be killed");
+        assert!(start.elapsed() < Duration::from_secs(600), "no such checkpoint appeared");
+        std::thread::sleep(Duration::from_millis(20));
     }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    read().unwrap()
+}
+
+/// A resumed run's rows are an uninterrupted one's, none lost or doubled (wall times aside).
+fn assert_same_rows(whole: &Path, resumed: &Path) {
+    for file in ["eval.csv", "train.csv"] {
+        let (a, b) = (without_wall(csv(&whole.join(file))), without_wall(csv(&resumed.join(file))));
+        assert_eq!(a, b, "{file}: the resumed run's rows are the uninterrupted run's");
+    }
+}
+
+/// The seeding's burst of updates (here 600 at once) is checkpointed between its chunks of
+/// 250, and a run killed inside it resumes there to an uninterrupted run's rows.
+#[test]
+fn a_run_killed_inside_the_seedings_updates_resumes_there() {
+    let (whole, killed) = (tempdir("whole-burst"), tempdir("killed-burst"));
+    let (env_steps, eval_every, episodes) = (800, 400, 1);
+    let extra = ["--set", "seed_steps=600"];
+    assert!(quietly(train(&whole, env_steps, eval_every, episodes, &extra)).success());
+
+    let often = [&extra[..], &["--checkpoint-minutes", "0"]].concat();
+    let saved = killed_at_checkpoint(train(&killed, env_steps, eval_every, episodes, &often), &killed, |p| {
+        p["interrupted_updates"].is_u64()
+    });
+    let done = saved["interrupted_updates"].as_u64().unwrap();
+    assert!(done == 250 || done == 500, "between two chunks: {done}");
+    assert!(killed.join(format!("checkpoint/600+{done}")).is_dir());
+    assert!(quietly(train(&killed, env_steps, eval_every, episodes, &often)).success());
+    assert_same_rows(&whole, &killed);
 }
 
 /// A run resumed on a machine where `auto` resolves otherwise (here: its manifest says the
@@ -204,25 +237,8 @@ fn a_resumed_run_keeps_the_precision_it_began_with() {
     let dir = tempdir("precision-kept");
     let (env_steps, eval_every, episodes) = (400, 200, 1);
     let extra = ["--set", "seed_steps=200"];
-    let mut child = train(&dir, env_steps, eval_every, episodes, &extra)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
     // Kill -9 at the checkpoint after the first evaluation.
-    let progress = dir.join("checkpoint/progress.json");
-    let start = Instant::now();
-    let evals_done = || -> Option<u64> {
-        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&progress).ok()?).ok()?["evals_done"]
-            .as_u64()
-    };
-    while evals_done() != Some(1) {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended before it could be killed");
-        assert!(start.elapsed() < Duration::from_secs(300), "no checkpoint appeared");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    killed_at_checkpoint(train(&dir, env_steps, eval_every, episodes, &extra), &dir, |p| p["evals_done"] == 1);
     let path = dir.join("manifest.json");
     let read = || -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap() };
     let mut began = read();

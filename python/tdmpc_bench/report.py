@@ -252,7 +252,7 @@ def _figures(runs, per_task, across, improvement, published, reps, seed, out):
             reach = max(st for (s, t, _), steps in runs.items() if (s, t) == (suite, task) for st in steps)
             for style, entry in _published_for(published, runs, suite, task):
                 if "table" in entry:
-                    _draw_table(ax, entry, reach)
+                    _draw_table(ax, entry, reach, style)
                     continue
                 ref = entry["curve"]
                 steps = [st for st in sorted(ref) if st <= reach]
@@ -311,14 +311,19 @@ def _published_for(published, runs, suite, task):
     return drawn
 
 
-def _draw_table(ax, entry, reach):
+# Table entries of a second or third source of one algorithm: another marker, as curves take
+# another line style.
+TABLE_MARKERS = {"--": "D", ":": "s", "-.": "^"}
+
+
+def _draw_table(ax, entry, reach, style):
     """A paper's table entries, which have no per-seed curve: the mean with a bar of one std."""
     points = [(st, p) for st, p in sorted(entry["table"].items()) if st <= reach]
     if not points:
         return
     runs = sorted({p[2] for _, p in points})
     ax.errorbar([st for st, _ in points], [p[0] for _, p in points], yerr=[p[1] for _, p in points],
-                fmt="D", ms=5, mfc="none", capsize=3, color=_colour(entry["algo"]),
+                fmt=TABLE_MARKERS.get(style, "D"), ms=5, mfc="none", capsize=3, color=_colour(entry["algo"]),
                 label=f"{_published_label(entry)} (mean ± std, n={'/'.join(map(str, runs))})")
 
 
@@ -383,7 +388,7 @@ def _seed_curves(runs, published, suite, tasks, cols, rows_n, out):
                         label=_label(algo) if i == 0 else None)
         for style, entry in _published_for(published, runs, suite, task):
             if "table" in entry:
-                _draw_table(ax, entry, reach)
+                _draw_table(ax, entry, reach, style)
                 continue
             by_seed = defaultdict(dict)
             for st, seeds in entry["curve"].items():
@@ -509,6 +514,13 @@ def _summary(runs, per_task, across, common, improvement, published, at_steps, r
     return path
 
 
+def _finite(text):
+    x = float(text)
+    if not math.isfinite(x):
+        raise ValueError(text)
+    return x
+
+
 class UserError(ValueError):
     """A published file that cannot be read, with a message for the user: shown without a
     traceback (see gym::python::to_error)."""
@@ -518,30 +530,42 @@ def read_published(path, task):
     """A published file -> {"curve": {step: {seed: value}}} for a learning curve (the TD-MPC
     format seed,step,return or the TD-MPC2 format step,reward|success,seed), or
     {"table": {step: (mean, std, runs)}} for a paper's table (task,step,mean,std,runs), of its
-    rows for `task`."""
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        columns = set(reader.fieldnames or [])
-        value = next((c for c in ("return", "reward", "success") if c in columns), None)
-        if {"task", "step", "mean", "std", "runs"} <= columns:
-            kind = "table"
-        elif value is not None and {"step", "seed"} <= columns:
-            kind = "curve"
-        else:
-            raise UserError(f"{path}: expected columns seed,step,return, step,reward|success,seed or "
-                            f"task,step,mean,std,runs; got {','.join(reader.fieldnames or [])}")
-        points = defaultdict(dict)
-        for line, row in enumerate(reader, start=2):
-            try:
-                step = int(float(row["step"]))
-                if kind == "table":
-                    if row["task"] == task:
-                        points[step] = (float(row["mean"]), float(row["std"]), int(row["runs"]))
-                    continue
-                scale = 100.0 if value == "success" and float(row[value]) > 1.0 else 1.0  # TD-MPC2 success in %
-                points[step][row["seed"]] = float(row[value]) / scale
-            except (TypeError, ValueError):
-                raise UserError(f"{path}, line {line}: not a number where one belongs: {row}") from None
+    rows for `task` (the full id, or the name after the family as in the file names)."""
+    short = task.split(":", 1)[-1]
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:  # a spreadsheet's BOM is no column
+            reader = csv.DictReader(f)
+            columns = set(reader.fieldnames or [])
+            value = next((c for c in ("return", "reward", "success") if c in columns), None)
+            if {"task", "step", "mean", "std", "runs"} <= columns:
+                kind = "table"
+            elif value is not None and {"step", "seed"} <= columns:
+                kind = "curve"
+            else:
+                raise UserError(f"{path}: expected columns seed,step,return, step,reward|success,seed or "
+                                f"task,step,mean,std,runs; got {','.join(reader.fieldnames or [])}")
+            points = defaultdict(dict)
+            for row in reader:
+                try:
+                    step = int(float(row["step"]))
+                    if kind == "table":
+                        if row["task"] in (task, short):
+                            if step in points:
+                                raise UserError(f"{path}, line {reader.line_num}: a second row of {task} at step {step}")
+                            mean, std, runs = _finite(row["mean"]), _finite(row["std"]), int(row["runs"])
+                            if std < 0 or runs < 1:
+                                raise ValueError
+                            points[step] = (mean, std, runs)
+                        continue
+                    scale = 100.0 if value == "success" and float(row[value]) > 1.0 else 1.0  # TD-MPC2 success in %
+                    points[step][row["seed"]] = _finite(row[value]) / scale
+                except UserError:
+                    raise
+                except (TypeError, ValueError):
+                    what = "finite numbers, std >= 0 and runs a whole number >= 1" if kind == "table" else "finite numbers"
+                    raise UserError(f"{path}, line {reader.line_num}: expected {what}: {row}") from None
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise UserError(f"{path}: not a UTF-8 CSV file ({e})") from None
     if not points:
         raise UserError(f"{path}: no row of task {task}" if kind == "table" else f"{path}: no rows")
     return {kind: dict(points)}

@@ -1,8 +1,8 @@
 //! The one training loop, whatever the algorithm: resume from the latest checkpoint, then
 //! evaluate, checkpoint and reseed every `eval_every` env steps, training in between, until
 //! the budget; then finish the run directory. Between evaluations an algorithm that can
-//! (TD-MPC) also checkpoints every `checkpoint_every` of wall time, at an episode's end, so
-//! a stopped run loses at most that much.
+//! (TD-MPC) also checkpoints every `checkpoint_every` of wall time, at an episode's end or
+//! between two chunks of its updates, so a stopped run loses at most about that much.
 
 use gym::{VideoSpec, VideoWriter};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -51,7 +51,9 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     let mut last_checkpoint = Instant::now();
     let final_return = loop {
         let env_step = progress.agent_step * repeat;
-        if env_step >= progress.evals_done * args.eval_every || progress.agent_step >= budget {
+        let due = env_step >= progress.evals_done * args.eval_every || progress.agent_step >= budget;
+        // Never between an episode and its updates (a checkpoint may come between them).
+        if due && progress.interrupted_updates.is_none() {
             let point = protocol::EvalPoint {
                 index: progress.evals_done,
                 agent_step: progress.agent_step,

@@ -35,6 +35,18 @@ pub fn episode_rng_seed(seed: u64, episode: u64) -> i64 {
     (train_episode_seed(seed, episode).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 33) as i64
 }
 
+/// Updates after a training episode come in chunks of this many, the RNG reseeded before
+/// each chunk but the first (by [`update_chunk_rng_seed`]), so that a checkpoint may come
+/// between two: TD-MPC's seeding ends with seed_steps updates at once (5,000 on DMControl,
+/// about 2 hours of a pixel run on a 2-core AVX2 CPU).
+pub const UPDATE_CHUNK: usize = 250;
+
+/// The RNG seed before the `chunk`-th (from 1) chunk of updates after training episode
+/// `episode` (see [`UPDATE_CHUNK`]).
+pub fn update_chunk_rng_seed(seed: u64, episode: u64, chunk: usize) -> i64 {
+    episode_rng_seed(seed, episode.wrapping_add((chunk as u64).wrapping_mul(1 << 40)))
+}
+
 /// A policy under evaluation, acting for several episodes at once. Deterministic given the
 /// episodes' seeds, and each episode's actions must not depend on which others share its
 /// batch: that is what makes batched evaluation equal sequential evaluation.
@@ -235,5 +247,9 @@ mod tests {
             (1..=5).flat_map(|seed| (0..20_000).map(move |e| episode_rng_seed(seed, e))).collect();
         assert_eq!(seeds.len(), 100_000, "no two episodes of five runs share a seed");
         assert!(seeds.iter().all(|&s| (0..1 << 31).contains(&s)), "every library takes 31 bits");
+        let chunks: std::collections::HashSet<i64> =
+            (0..1_000).flat_map(|e| (1..=20).map(move |c| update_chunk_rng_seed(1, e, c))).collect();
+        assert_eq!(chunks.len(), 20_000);
+        assert!(chunks.iter().all(|s| (0..1 << 31).contains(s)));
     }
 }

@@ -198,7 +198,7 @@ pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Written> {
     let files = Python::attach(|py| {
         let module = gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?;
         let published = pyo3::types::PyDict::new(py);
-        let read = |e| py_err(py, "reading a published curve")(e);
+        let read = |e| py_err(py, "reading a published curve or table")(e);
         for curve in &curves {
             let path = curve.path.to_string_lossy().to_string();
             // {"curve": ...} or {"table": ...}, completed into the entry report.py draws.

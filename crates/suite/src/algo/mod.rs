@@ -28,9 +28,10 @@ pub trait Algorithm {
     /// Collect experience and learn until agent step `until` (an episode may run past it,
     /// never past the run's budget), with one train.csv row per finished training episode.
     /// An algorithm that reseeds at every episode (protocol::episode_rng_seed) may stop
-    /// earlier, at the end of an episode and its updates, once `checkpoint_due` says so, and
-    /// returns [`Stopped::ForCheckpoint`]: the driver then checkpoints there. One that does
-    /// not ignores it.
+    /// earlier, at the end of an episode and its updates or between two chunks of those
+    /// (`progress.interrupted_updates`), once `checkpoint_due` says so, and returns
+    /// [`Stopped::ForCheckpoint`]: the driver then checkpoints there. One that does not
+    /// ignores it.
     fn train_until(
         &mut self,
         until: u64,
@@ -53,7 +54,7 @@ pub trait Algorithm {
 /// Why [`Algorithm::train_until`] returned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stopped {
-    /// At `until` (or the budget).
+    /// At or past `until` (an episode may run past it), or at the budget.
     Reached,
     /// Before `until`, at an episode's end, because a checkpoint was due.
     ForCheckpoint,

@@ -10,12 +10,12 @@ use std::time::Instant;
 use gym::{ActionRepeat, Env, PyEnv, TaskId};
 use serde_json::{Map, Value, json};
 use tch::{Device, Kind, Tensor};
-use tdmpc::{Config, Episode, ObsShape, PlanState, Precision, Replay, TdMpc, UpdateStats};
+use tdmpc::{Config, Episode, ObsShape, PlanState, Precision, Replay, TdMpc};
 
 use crate::algo::{Algorithm, Stopped, box_action_dim};
 use crate::args::TrainArgs;
 use crate::protocol::{self, Actor};
-use crate::run::{Manifest, Progress, RunDir, TrainRow, seconds_since};
+use crate::run::{Checkpoints, Manifest, Progress, RunDir, TrainRow, seconds_since};
 use crate::{Result, SuiteError};
 
 /// The reference's defaults for the task, then the overrides, checked as a whole.
@@ -70,6 +70,19 @@ pub struct Tdmpc {
     budget: u64,
     /// Whether seeding has ended with its burst of seed_steps updates.
     seeded: bool,
+    /// The last training episode, while a checkpoint interrupts its updates.
+    owed: Option<Owed>,
+}
+
+/// A training episode in the replay buffer and the updates it is owed, for its train.csv row.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Owed {
+    ret: f64,
+    length: u64,
+    updates: usize,
+    /// Updates done, and their losses (consistency, reward, value, pi, grad norm) summed.
+    done: usize,
+    sums: [f64; 5],
 }
 
 impl std::fmt::Debug for Tdmpc {
@@ -93,7 +106,37 @@ impl Tdmpc {
         // T + 1 slots per episode: room for the steps plus one final observation per episode.
         let replay =
             Replay::new(stored + stored / 4 + 1_000, obs, action_dim, cfg.horizon, cfg.per_alpha, cfg.per_beta);
-        Ok(Tdmpc { cfg, agent, replay, env, seed: args.seed, budget, seeded: false })
+        Ok(Tdmpc { cfg, agent, replay, env, seed: args.seed, budget, seeded: false, owed: None })
+    }
+
+    /// The updates `owed` is owed, in chunks of protocol::UPDATE_CHUNK, torch reseeded before
+    /// each but the first; None where a checkpoint came due between two chunks, the episode
+    /// then kept in `self.owed` and the updates done in `progress.interrupted_updates`.
+    fn update(&mut self, mut owed: Owed, progress: &mut Progress, checkpoint_due: &dyn Fn() -> bool) -> Option<Owed> {
+        let (resumed_at, started) = (owed.done, Instant::now());
+        while owed.done < owed.updates {
+            if owed.done > 0 && owed.done.is_multiple_of(protocol::UPDATE_CHUNK) {
+                if owed.done > resumed_at && checkpoint_due() {
+                    break;
+                }
+                let chunk = owed.done / protocol::UPDATE_CHUNK;
+                tch::manual_seed(protocol::update_chunk_rng_seed(self.seed, progress.episodes, chunk));
+            }
+            let s = self.agent.update(&mut self.replay);
+            for (sum, x) in owed.sums.iter_mut().zip([s.consistency, s.reward, s.value, s.pi, s.grad_norm]) {
+                *sum += x;
+            }
+            owed.done += 1;
+        }
+        progress.wall.update_s += seconds_since(started);
+        let finished = owed.done == owed.updates;
+        progress.interrupted_updates = (!finished).then_some(owed.done as u64);
+        if finished {
+            Some(owed)
+        } else {
+            self.owed = Some(owed);
+            None
+        }
     }
 
     /// One training episode: uniform random actions until seed_steps, then the planner with
@@ -126,7 +169,9 @@ impl Algorithm for Tdmpc {
         self.cfg.action_repeat
     }
 
-    /// Reseeds torch at every episode, so it stops for a checkpoint at any episode's end.
+    /// Reseeds torch at every episode and between its chunks of updates
+    /// (protocol::UPDATE_CHUNK), so it stops for a checkpoint at any episode's end or between
+    /// two chunks; an episode whose updates a checkpoint interrupted is finished first.
     fn train_until(
         &mut self,
         until: u64,
@@ -134,33 +179,41 @@ impl Algorithm for Tdmpc {
         run: &mut RunDir,
         checkpoint_due: &dyn Fn() -> bool,
     ) -> Result<Stopped> {
-        while progress.agent_step < until {
-            tch::manual_seed(protocol::episode_rng_seed(self.seed, progress.episodes));
-            let (episode, ret) = self.collect_episode(progress)?;
-            self.replay.push(&episode);
-            let updates = if progress.agent_step >= self.cfg.seed_steps as u64 && self.replay.can_sample() {
-                // Seeding ends with seed_steps updates at once, then one per agent step.
-                let n = if self.seeded { episode.len() } else { progress.agent_step as usize };
-                self.seeded = true;
-                n
-            } else {
-                0
+        loop {
+            let owed = match self.owed.take() {
+                Some(owed) => owed,
+                None if progress.agent_step < until => {
+                    tch::manual_seed(protocol::episode_rng_seed(self.seed, progress.episodes));
+                    let (episode, ret) = self.collect_episode(progress)?;
+                    self.replay.push(&episode);
+                    let updates = if progress.agent_step >= self.cfg.seed_steps as u64 && self.replay.can_sample() {
+                        // Seeding ends with seed_steps updates at once, then one per agent step.
+                        let n = if self.seeded { episode.len() } else { progress.agent_step as usize };
+                        self.seeded = true;
+                        n
+                    } else {
+                        0
+                    };
+                    Owed { ret, length: episode.len() as u64, updates, done: 0, sums: [0.0; 5] }
+                }
+                None => return Ok(Stopped::Reached),
             };
-            let started = Instant::now();
-            let losses = mean_stats((0..updates).map(|_| self.agent.update(&mut self.replay)));
-            progress.wall.update_s += seconds_since(started);
+            let Some(owed) = self.update(owed, progress, checkpoint_due) else {
+                return Ok(Stopped::ForCheckpoint);
+            };
+            let mean = owed.sums.map(|sum| (owed.done > 0).then(|| sum / owed.done as f64));
             run.append_train(&TrainRow {
                 episode: progress.episodes,
                 env_step: progress.agent_step * self.cfg.action_repeat as u64,
                 agent_step: progress.agent_step,
-                ret,
-                length: episode.len() as u64,
-                updates,
-                consistency_loss: losses[0],
-                reward_loss: losses[1],
-                value_loss: losses[2],
-                pi_loss: losses[3],
-                grad_norm: losses[4],
+                ret: owed.ret,
+                length: owed.length,
+                updates: owed.updates,
+                consistency_loss: mean[0],
+                reward_loss: mean[1],
+                value_loss: mean[2],
+                pi_loss: mean[3],
+                grad_norm: mean[4],
                 wall_s: run.wall_s(),
                 ..TrainRow::of(run.key())
             })?;
@@ -169,7 +222,6 @@ impl Algorithm for Tdmpc {
                 return Ok(Stopped::ForCheckpoint);
             }
         }
-        Ok(Stopped::Reached)
     }
 
     fn actor(&mut self, agent_step: u64) -> Box<dyn Actor + '_> {
@@ -184,6 +236,20 @@ impl Algorithm for Tdmpc {
         named.push(("replay_cursor".into(), Tensor::from_slice(&[cursor, written])));
         named.push(("replay_max_priority".into(), Tensor::from_slice(&[max_priority])));
         named.push(("seeded".into(), Tensor::from_slice(&[i64::from(self.seeded)])));
+        if let Some(o) = &self.owed {
+            let owed = [
+                o.ret,
+                o.length as f64,
+                o.updates as f64,
+                o.done as f64,
+                o.sums[0],
+                o.sums[1],
+                o.sums[2],
+                o.sums[3],
+                o.sums[4],
+            ];
+            named.push(("owed".into(), Tensor::from_slice(&owed)));
+        }
         // Serialised in memory (the checkpoint's size again, briefly), then written by Rust:
         // libtorch's own file writer aborts the process (an exception from a destructor) when
         // the disk fills up.
@@ -198,7 +264,7 @@ impl Algorithm for Tdmpc {
         std::fs::write(&path, bytes).map_err(|source| SuiteError::Io { op: "writing", path, error: source })
     }
 
-    fn load(&mut self, dir: &Path, _progress: &Progress) -> Result<()> {
+    fn load(&mut self, dir: &Path, progress: &Progress) -> Result<()> {
         let path = dir.join(STATE);
         let named: HashMap<String, Tensor> = Tensor::load_multi(&path)
             .map_err(|e| SuiteError::Checkpoint { path: path.clone(), message: e.to_string(), root: dir.into() })?
@@ -221,6 +287,17 @@ impl Algorithm for Tdmpc {
         let [cursor, written] = cursor[..] else { return Err(missing("[cursor, written] pair")) };
         self.replay.restore(&replay_tensors, (max_priority, cursor, written));
         self.seeded = seeded != 0;
+        self.owed = match (get("owed").map(Vec::<f64>::try_from).transpose()?, progress.interrupted_updates) {
+            (None, None) => None,
+            (Some(o), Some(done)) if o.len() == 9 && o[3] == done as f64 => Some(Owed {
+                ret: o[0],
+                length: o[1] as u64,
+                updates: o[2] as usize,
+                done: done as usize,
+                sums: [o[4], o[5], o[6], o[7], o[8]],
+            }),
+            _ => return Err(missing("episode whose updates progress.json says were interrupted")),
+        };
         Ok(())
     }
 
@@ -238,24 +315,26 @@ const STATE: &str = "tdmpc.ot";
 /// manifest's `precision`), so that a run stopped on one kind of CPU goes on in the same
 /// arithmetic on another (a Slurm requeue onto other nodes, another workstation).
 fn precisions(cfg: &Config, args: &TrainArgs) -> Result<(Precision, Precision)> {
-    let began = Manifest::resumed_section(&args.out, "precision")?;
-    let kept = |precision: Precision, part: &str| {
+    // Only a run with a checkpoint to resume keeps anything; one without starts afresh.
+    let resuming = Checkpoints::of(&args.out).latest()?.is_some();
+    let began = if resuming { Manifest::resumed_section(&args.out, "precision")? } else { None };
+    let keep = |precision: Precision, part: &str| {
         let recorded = began.as_ref().and_then(|s| s.get(part)).and_then(Value::as_str).and_then(Precision::parse);
         match (precision, recorded) {
-            (Precision::Auto, Some(recorded)) => recorded,
-            (precision, _) => precision,
+            (Precision::Auto, Some(recorded)) => (recorded, recorded == Precision::Bf16),
+            (precision, _) => (precision, false),
         }
     };
-    let kept = (kept(cfg.precision, "planning"), kept(cfg.update_precision, "update"));
-    let slow = [kept.0, kept.1].contains(&Precision::Bf16) && Precision::Auto.resolve(args.device) != Kind::BFloat16;
-    if slow && began.is_some() {
+    let ((planning, kept_bf16), (update, kept_bf16_update)) =
+        (keep(cfg.precision, "planning"), keep(cfg.update_precision, "update"));
+    if (kept_bf16 || kept_bf16_update) && Precision::Auto.resolve(args.device) != Kind::BFloat16 {
         eprintln!(
             "note: {} began in bf16 (`auto` on a machine with fast bf16 products) and goes on in bf16, \
-             which this CPU (no AMX or AVX512-BF16) computes many times slower than fp32",
+             for which this CPU (no AMX or AVX512-BF16) has no fast path",
             args.out.display()
         );
     }
-    Ok(kept)
+    Ok((planning, update))
 }
 
 /// One training episode of `agent` in `env` (see [`Tdmpc::collect_episode`]).
@@ -325,18 +404,6 @@ impl Actor for Planner<'_> {
         }
         Ok(Vec::<Vec<f32>>::try_from(plan.action)?)
     }
-}
-
-/// The mean of each loss over the updates (None for all where no update ran).
-fn mean_stats(stats: impl Iterator<Item = UpdateStats>) -> [Option<f64>; 5] {
-    let (mut sum, mut n) = ([0.0; 5], 0usize);
-    for s in stats {
-        for (acc, x) in sum.iter_mut().zip([s.consistency, s.reward, s.value, s.pi, s.grad_norm]) {
-            *acc += x;
-        }
-        n += 1;
-    }
-    sum.map(|x| (n > 0).then(|| x / n as f64))
 }
 
 #[cfg(test)]

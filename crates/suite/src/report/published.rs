@@ -91,6 +91,15 @@ fn from_index(dir: &Path, index: &Path, runs: &[RunKey]) -> Result<Vec<Curve>> {
                 ),
             });
         }
+        if row.path.trim().is_empty() {
+            return Err(SuiteError::Published {
+                path: index.into(),
+                message: format!(
+                    "the row of {} / {} has no path: give the data file's path, relative to the index",
+                    row.task, row.algo
+                ),
+            });
+        }
         let made_with = match (row.implementation, row.action_repeat) {
             (Some(code), Some(repeat)) => Some(format!("{code}, action repeat {repeat}")),
             (code, repeat) => code.or(repeat.map(|r| format!("action repeat {r}"))),

@@ -1,5 +1,6 @@
 //! `checkpoint/`: where a run can be resumed from. `checkpoint/<n>/` holds the algorithm's
-//! files of the checkpoint at agent step n (after an evaluation, or between two);
+//! files of the checkpoint at agent step n (after an evaluation, or between two;
+//! `checkpoint/<n>+<k>/` after k updates of the episode that ended at agent step n);
 //! `checkpoint/progress.json`, written last, names the newest complete one with the counters
 //! every algorithm shares. A crash while writing a checkpoint leaves progress.json naming the
 //! one before, whose files are still there.
@@ -28,6 +29,21 @@ pub struct Progress {
     /// Those seconds by phase (absent from checkpoints written before it existed).
     #[serde(default)]
     pub wall: WallBreakdown,
+    /// Where a checkpoint interrupted the updates after the last training episode (TD-MPC's
+    /// seeding ends with seed_steps updates at once: hours of a pixel run on some CPUs), the
+    /// updates done; None once they are all done, as at every evaluation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub interrupted_updates: Option<u64>,
+}
+
+impl Progress {
+    /// The name of this checkpoint's directory.
+    fn dir_name(&self) -> String {
+        match self.interrupted_updates {
+            Some(done) => format!("{}+{done}", self.agent_step),
+            None => self.agent_step.to_string(),
+        }
+    }
 }
 
 /// The checkpoints of one run directory.
@@ -46,7 +62,7 @@ impl Checkpoints {
     }
 
     fn files(&self, progress: &Progress) -> PathBuf {
-        let files = self.root.join(progress.agent_step.to_string());
+        let files = self.root.join(progress.dir_name());
         let before = self.root.join(progress.evals_done.to_string());
         // Builds before checkpoints between evaluations named the directory by evaluation.
         if !files.is_dir() && before.is_dir() { before } else { files }
@@ -81,10 +97,10 @@ impl Checkpoints {
         })
     }
 
-    /// Save the checkpoint at `progress.agent_step`: `write` puts the algorithm's files into
-    /// the directory it is given, then progress.json is replaced, then older checkpoints go.
+    /// Save the checkpoint at `progress`: `write` puts the algorithm's files into the
+    /// directory it is given, then progress.json is replaced, then older checkpoints go.
     pub fn save(&self, progress: &Progress, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-        let dir = self.root.join(progress.agent_step.to_string());
+        let dir = self.root.join(progress.dir_name());
         let _ = std::fs::remove_dir_all(&dir); // a partial one from a crash
         std::fs::create_dir_all(&dir).map_err(|source| SuiteError::Io {
             op: "creating",
@@ -166,6 +182,15 @@ mod tests {
         checkpoints.save(&between, write("c")).unwrap();
         let (progress, files) = checkpoints.latest().unwrap().unwrap();
         assert_eq!((progress, files), (between, dir.join("checkpoint/25")));
+        // Twice inside one episode's updates: each its own directory, the complete one kept
+        // until the next is written.
+        for done in [250, 500] {
+            let inside = Progress { interrupted_updates: Some(done), ..between };
+            checkpoints.save(&inside, write("d")).unwrap();
+            let (progress, files) = checkpoints.latest().unwrap().unwrap();
+            assert_eq!((progress, files), (inside, dir.join(format!("checkpoint/25+{done}"))));
+        }
+        assert!(!dir.join("checkpoint/25+250").exists() && !dir.join("checkpoint/25").exists());
         checkpoints.remove();
         assert!(!dir.join("checkpoint").exists());
         let _ = std::fs::remove_dir_all(&dir);

@@ -141,7 +141,8 @@ impl Manifest {
     /// The first field, if any, in which `old` (the manifest already in the run directory)
     /// is not this run, with the old and the new value (of two configs, only the entries that
     /// differ). Where a checkpoint is to be resumed, the run must also be computed the same
-    /// way: the same threads, device and resolved precision.
+    /// way: the same threads, device and resolved precision (which TD-MPC keeps from the
+    /// manifest for `auto`, so that this only catches a hand-edited one).
     pub fn differs_from(&self, old: &Manifest, resuming: bool) -> Option<(String, Value, Value)> {
         let object = |v: Value| match v {
             Value::Object(map) => map,
