@@ -1,6 +1,6 @@
-//! Published learning curves drawn beside ours: those shipped with the project
-//! (results/published, listed in its index.csv; see its README for sources and step units)
-//! or a directory of the user's.
+//! Published results drawn beside ours, learning curves or a paper's table entries: those
+//! shipped with the project (results/published, listed in its index.csv; see its README for
+//! sources and step units) or a directory of the user's.
 
 use std::path::{Path, PathBuf};
 
@@ -10,7 +10,8 @@ use crate::report::Reference;
 use crate::run::RunKey;
 use crate::{Result, SuiteError};
 
-/// One published curve file for a task and algorithm of our runs.
+/// One published file (a curve, or a table holding the task's entries) for a task and
+/// algorithm of our runs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Curve {
     pub task: String,
