@@ -49,6 +49,12 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         std::fs::create_dir_all(dir.join(name)).unwrap();
         std::fs::write(dir.join(name).join("cartpole-swingup.csv"), [header.as_bytes(), rows].concat()).unwrap();
     }
+    std::fs::create_dir_all(dir.join("empty-index")).unwrap();
+    std::fs::write(
+        dir.join("empty-index/index.csv"),
+        "source,algo,benchmark,task,path,format,step_unit,implementation,action_repeat\n",
+    )
+    .unwrap();
     let table = |name: &str| -> Vec<String> {
         let reference = dir.join(name).to_string_lossy().to_string();
         ["report", &runs.to_string_lossy(), "--reference", &reference, "--out", &dir.join("out").to_string_lossy()]
@@ -132,6 +138,7 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (table("nan-mean"), "line 2: expected finite numbers"),
         (table("twice"), "a second row of dmc:cartpole-swingup at step 1000"),
         (table("latin-1"), "not a UTF-8 CSV file"),
+        (table("empty-index"), "index.csv: no rows: expected the header"),
         (
             vec!["check".into(), runs.into(), "--baseline".into(), runs.into(), "--tolerance".into(), "nan".into()],
             "is not a tolerance",

@@ -43,6 +43,12 @@ pub fn curves(reference: &Reference, runs: &[RunKey]) -> Result<Vec<Curve>> {
         Reference::Published => shipped()?,
         Reference::Dir(dir) => dir.clone(),
     };
+    if !dir.is_dir() {
+        return Err(SuiteError::Published {
+            path: dir,
+            message: "no such directory: --reference takes `published` (the results shipped with the project) or a directory with an index.csv or <task>.csv files".into(),
+        });
+    }
     let index = dir.join("index.csv");
     let curves = if index.exists() { from_index(&dir, &index, runs)? } else { by_task_name(&dir, runs)? };
     if curves.is_empty() {
@@ -76,8 +82,15 @@ fn shipped() -> Result<PathBuf> {
 }
 
 fn from_index(dir: &Path, index: &Path, runs: &[RunKey]) -> Result<Vec<Curve>> {
+    let rows = crate::run::read::<IndexRow>(index)?;
+    if rows.is_empty() {
+        return Err(SuiteError::Published {
+            path: index.into(),
+            message: "no rows: expected the header source,algo,benchmark,task,path,format,step_unit,implementation,action_repeat and one row per published file (results/published/index.csv is one)".into(),
+        });
+    }
     let mut curves = Vec::new();
-    for row in crate::run::read::<IndexRow>(index)? {
+    for row in rows {
         let beside = drawn_beside(&row.algo);
         // Our SAC runs are `sac:<protocol>`: published SAC goes beside each of them.
         if !runs.iter().any(|k| k.task == row.task && base_algo(&k.algo) == beside) {
