@@ -210,12 +210,13 @@ fn assert_same_rows(whole: &Path, resumed: &Path) {
     }
 }
 
-/// The seeding's burst of updates (here 600 at once) is checkpointed between its chunks of
-/// 250, and a run killed inside it resumes there to an uninterrupted run's rows.
+/// The seeding's burst of updates (here 600 at once, at an evaluation's step) is checkpointed
+/// between its chunks of 250, no evaluation comes before it is done, and a run killed inside
+/// it resumes there to an uninterrupted run's rows.
 #[test]
 fn a_run_killed_inside_the_seedings_updates_resumes_there() {
     let (whole, killed) = (tempdir("whole-burst"), tempdir("killed-burst"));
-    let (env_steps, eval_every, episodes) = (800, 400, 1);
+    let (env_steps, eval_every, episodes) = (800, 600, 1);
     let extra = ["--set", "seed_steps=600"];
     assert!(quietly(train(&whole, env_steps, eval_every, episodes, &extra)).success());
 

@@ -52,7 +52,7 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     let final_return = loop {
         let env_step = progress.agent_step * repeat;
         let due = env_step >= progress.evals_done * args.eval_every || progress.agent_step >= budget;
-        // Never between an episode and its updates (a checkpoint may come between them).
+        // No evaluation while an episode's updates are interrupted (by a checkpoint).
         if due && progress.interrupted_updates.is_none() {
             let point = protocol::EvalPoint {
                 index: progress.evals_done,

@@ -56,7 +56,8 @@ pub trait Algorithm {
 pub enum Stopped {
     /// At or past `until` (an episode may run past it), or at the budget.
     Reached,
-    /// Before `until`, at an episode's end, because a checkpoint was due.
+    /// Because a checkpoint was due: at an episode's end before `until`, or between two chunks
+    /// of an episode's updates (`Progress::interrupted_updates`).
     ForCheckpoint,
 }
 

@@ -112,7 +112,12 @@ impl Tdmpc {
     /// The updates `owed` is owed, in chunks of protocol::UPDATE_CHUNK, torch reseeded before
     /// each but the first; None where a checkpoint came due between two chunks, the episode
     /// then kept in `self.owed` and the updates done in `progress.interrupted_updates`.
-    fn update(&mut self, mut owed: Owed, progress: &mut Progress, checkpoint_due: &dyn Fn() -> bool) -> Option<Owed> {
+    fn run_owed_updates(
+        &mut self,
+        mut owed: Owed,
+        progress: &mut Progress,
+        checkpoint_due: &dyn Fn() -> bool,
+    ) -> Option<Owed> {
         let (resumed_at, started) = (owed.done, Instant::now());
         while owed.done < owed.updates {
             if owed.done > 0 && owed.done.is_multiple_of(protocol::UPDATE_CHUNK) {
@@ -198,7 +203,7 @@ impl Algorithm for Tdmpc {
                 }
                 None => return Ok(Stopped::Reached),
             };
-            let Some(owed) = self.update(owed, progress, checkpoint_due) else {
+            let Some(owed) = self.run_owed_updates(owed, progress, checkpoint_due) else {
                 return Ok(Stopped::ForCheckpoint);
             };
             let mean = owed.sums.map(|sum| (owed.done > 0).then(|| sum / owed.done as f64));

@@ -17,7 +17,8 @@ use crate::{Result, SuiteError};
 pub struct Progress {
     /// Agent steps (decisions) taken in training; env steps are these x action repeat.
     pub agent_step: u64,
-    /// Training episodes begun: the next one is seeded by protocol::train_episode_seed(seed, episodes).
+    /// Training episodes done (their train.csv rows written): the next one, or the one whose
+    /// updates a checkpoint interrupted, is seeded by protocol::train_episode_seed(seed, episodes).
     pub episodes: u64,
     /// Evaluations done; the next is due at env step evals_done x eval_every.
     pub evals_done: u64,
@@ -65,7 +66,7 @@ impl Checkpoints {
         let files = self.root.join(progress.dir_name());
         let before = self.root.join(progress.evals_done.to_string());
         // Builds before checkpoints between evaluations named the directory by evaluation.
-        if !files.is_dir() && before.is_dir() { before } else { files }
+        if !files.is_dir() && before.is_dir() && progress.interrupted_updates.is_none() { before } else { files }
     }
 
     /// The newest complete checkpoint: its progress and the directory of its files.

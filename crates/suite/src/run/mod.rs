@@ -82,7 +82,8 @@ pub fn final_success_rate(dir: &Path) -> Result<Option<f64>> {
 }
 
 /// The env step where a resume of the run in `dir` starts: that of the last evaluation or
-/// training episode its newest checkpoint holds. None without a checkpoint.
+/// training episode its newest checkpoint holds (one inside an episode's updates holds the
+/// rows before that episode). None without a checkpoint.
 pub fn resume_env_step(dir: &Path) -> Result<Option<u64>> {
     let Some((progress, _)) = Checkpoints::of(dir).latest()? else { return Ok(None) };
     let evaluated = read_first::<EvalRow>(&dir.join(EVAL_CSV), progress.eval_rows)?.into_iter().map(|r| r.env_step);
