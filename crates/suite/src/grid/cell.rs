@@ -9,11 +9,10 @@ use crate::{Result, SuiteError};
 #[derive(Debug, Clone, PartialEq)]
 pub enum CellState {
     Pending,
-    /// Rows up to `env_step`; a resume starts from the checkpoint after the evaluation at
-    /// `resumes_from` (None: from the start).
+    /// Rows up to `env_step`; a resume starts from the newest checkpoint (None: from the start).
     Partial {
         env_step: u64,
-        resumes_from: Option<u64>,
+        resumes_from: Option<run::ResumePoint>,
     },
     Failed {
         error: String,
@@ -38,7 +37,7 @@ impl CellState {
         }
         match run::latest_env_step(&cell.dir) {
             Some(env_step) => {
-                CellState::Partial { env_step, resumes_from: run::resume_env_step(&cell.dir).ok().flatten() }
+                CellState::Partial { env_step, resumes_from: run::resume_point(&cell.dir).ok().flatten() }
             }
             None => CellState::Pending,
         }

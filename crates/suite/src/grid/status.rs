@@ -39,7 +39,13 @@ pub fn status(suite: &Suite) -> Result<String> {
                 (suite.env_steps, score)
             }
             CellState::Partial { env_step, resumes_from } => {
-                let from = resumes_from.map_or("the start".to_string(), |s| format!("env step {s}"));
+                let from = match resumes_from.and_then(|p| p.env_step.map(|s| (s, p.interrupted_updates))) {
+                    None => "the start".to_string(),
+                    Some((step, None)) => format!("env step {step}"),
+                    Some((step, Some(done))) => {
+                        format!("env step {step}, inside the next episode's updates ({done} done)")
+                    }
+                };
                 (*env_step, format!("resumes from {from}"))
             }
             CellState::Failed { error } => (run::latest_env_step(&cell.dir).unwrap_or(0), error.clone()),

@@ -81,14 +81,23 @@ pub fn final_success_rate(dir: &Path) -> Result<Option<f64>> {
     Ok(flags.filter(|f| !f.is_empty()).map(|f| f.iter().filter(|&&s| s).count() as f64 / f.len() as f64))
 }
 
-/// The env step where a resume of the run in `dir` starts: that of the last evaluation or
-/// training episode its newest checkpoint holds (one inside an episode's updates holds the
-/// rows before that episode). None without a checkpoint.
-pub fn resume_env_step(dir: &Path) -> Result<Option<u64>> {
+/// Where a resume of a run starts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ResumePoint {
+    /// The env step of the last evaluation or training episode the checkpoint holds (the
+    /// start: None).
+    pub env_step: Option<u64>,
+    /// Updates done of the next episode's, where the checkpoint came inside them.
+    pub interrupted_updates: Option<u64>,
+}
+
+/// Where a resume of the run in `dir` starts; None without a checkpoint.
+pub fn resume_point(dir: &Path) -> Result<Option<ResumePoint>> {
     let Some((progress, _)) = Checkpoints::of(dir).latest()? else { return Ok(None) };
     let evaluated = read_first::<EvalRow>(&dir.join(EVAL_CSV), progress.eval_rows)?.into_iter().map(|r| r.env_step);
     let trained = read_first::<TrainRow>(&dir.join(TRAIN_CSV), progress.train_rows)?.into_iter().map(|r| r.env_step);
-    Ok(evaluated.chain(trained).max())
+    let env_step = evaluated.chain(trained).max();
+    Ok(Some(ResumePoint { env_step, interrupted_updates: progress.interrupted_updates }))
 }
 
 /// Whether the CSV file at `path` holds any data row (a header alone is none).
