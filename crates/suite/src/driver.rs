@@ -21,12 +21,12 @@ pub fn train(args: &TrainArgs) -> Result<f64> {
     crate::args::check_device(args.device)?; // a suite's cell names its device unchecked
     algo::config(args)?; // bad overrides are refused before the directory is touched
     let _lock = Lock::acquire(&args.out)?;
-    let mut algo = algo::build(args, protocol::rng_seed(args.seed, 0))?;
+    let checkpoints = Checkpoints::of(&args.out);
+    let latest = checkpoints.latest()?;
+    let mut algo = algo::build(args, protocol::rng_seed(args.seed, 0), latest.is_some())?;
     let mut sections = algo.sections();
     sections.insert("task_protocol".into(), task_protocol(args, algo.action_repeat())?);
     let mut manifest = Manifest::new(args.identity(algo.config()), args.threads, device_name(args.device), sections)?;
-    let checkpoints = Checkpoints::of(&args.out);
-    let latest = checkpoints.latest()?;
     let old = refuse_another_run(args, &manifest, latest.is_some())?;
     let repeat = algo.action_repeat() as u64;
     let budget = args.env_steps / repeat;

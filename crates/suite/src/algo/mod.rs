@@ -84,10 +84,10 @@ pub fn with_keys_added_later(mut identity: Identity) -> Identity {
 }
 
 /// The algorithm's training state for a new run (a resume then loads a checkpoint into
-/// it), with its random streams seeded by `seed`.
-pub fn build(args: &TrainArgs, seed: i64) -> Result<Box<dyn Algorithm>> {
+/// it, `resuming`), with its random streams seeded by `seed`.
+pub fn build(args: &TrainArgs, seed: i64, resuming: bool) -> Result<Box<dyn Algorithm>> {
     Ok(match args.algo {
-        Algo::Tdmpc => Box::new(tdmpc::Tdmpc::new(args, seed)?),
+        Algo::Tdmpc => Box::new(tdmpc::Tdmpc::new(args, seed, resuming)?),
         Algo::Sac => Box::new(sac::Sac::new(args, seed)?),
     })
 }

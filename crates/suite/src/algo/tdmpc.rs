@@ -15,7 +15,7 @@ use tdmpc::{Config, Episode, ObsShape, PlanState, Precision, Replay, TdMpc};
 use crate::algo::{Algorithm, Stopped, box_action_dim};
 use crate::args::TrainArgs;
 use crate::protocol::{self, Actor};
-use crate::run::{Checkpoints, Manifest, Progress, RunDir, TrainRow, seconds_since};
+use crate::run::{Manifest, Progress, RunDir, TrainRow, seconds_since};
 use crate::{Result, SuiteError};
 
 /// The reference's defaults for the task, then the overrides, checked as a whole.
@@ -92,7 +92,8 @@ impl std::fmt::Debug for Tdmpc {
 }
 
 impl Tdmpc {
-    pub fn new(args: &TrainArgs, seed: i64) -> Result<Self> {
+    /// `resuming`: a checkpoint of the run will be loaded into it.
+    pub fn new(args: &TrainArgs, seed: i64, resuming: bool) -> Result<Self> {
         let cfg = resolve_config(&args.task, &args.overrides)?;
         tch::set_num_threads(args.threads as i32);
         let env = gym::make(&args.task, args.seed, Some(cfg.action_repeat))?;
@@ -101,7 +102,7 @@ impl Tdmpc {
         let budget = args.env_steps / cfg.action_repeat as u64;
         let stored = budget.min(1_000_000) as usize;
         tch::manual_seed(seed);
-        let (precision, update_precision) = precisions(&cfg, args)?;
+        let (precision, update_precision) = precisions(&cfg, args, resuming)?;
         let agent = TdMpc::new(obs, action_dim, Config { precision, update_precision, ..cfg.clone() }, args.device)?;
         // T + 1 slots per episode: room for the steps plus one final observation per episode.
         let replay =
@@ -319,9 +320,8 @@ const STATE: &str = "tdmpc.ot";
 /// fast bf16 products), but a resumed run keeps what it resolved to when it began (its
 /// manifest's `precision`), so that a run stopped on one kind of CPU goes on in the same
 /// arithmetic on another (a Slurm requeue onto other nodes, another workstation).
-fn precisions(cfg: &Config, args: &TrainArgs) -> Result<(Precision, Precision)> {
+fn precisions(cfg: &Config, args: &TrainArgs, resuming: bool) -> Result<(Precision, Precision)> {
     // Only a run with a checkpoint to resume keeps anything; one without starts afresh.
-    let resuming = Checkpoints::of(&args.out).latest()?.is_some();
     let began = if resuming { Manifest::resumed_section(&args.out, "precision")? } else { None };
     let keep = |precision: Precision, part: &str| {
         let recorded = began.as_ref().and_then(|s| s.get(part)).and_then(Value::as_str).and_then(Precision::parse);
