@@ -531,41 +531,54 @@ def read_published(path, task):
     format seed,step,return or the TD-MPC2 format step,reward|success,seed), or
     {"table": {step: (mean, std, runs)}} for a paper's table (task,step,mean,std,runs), of its
     rows for `task` (the full id, or the name after the family as in the file names)."""
-    short = task.split(":", 1)[-1]
     try:
         with open(path, newline="", encoding="utf-8-sig") as f:  # a spreadsheet's BOM is no column
             reader = csv.DictReader(f)
             columns = set(reader.fieldnames or [])
-            value = next((c for c in ("return", "reward", "success") if c in columns), None)
             if {"task", "step", "mean", "std", "runs"} <= columns:
-                kind = "table"
-            elif value is not None and {"step", "seed"} <= columns:
-                kind = "curve"
-            else:
-                raise UserError(f"{path}: expected columns seed,step,return, step,reward|success,seed or "
-                                f"task,step,mean,std,runs; got {','.join(reader.fieldnames or [])}")
-            points = defaultdict(dict)
-            for row in reader:
-                try:
-                    step = int(float(row["step"]))
-                    if kind == "table":
-                        if row["task"] in (task, short):
-                            if step in points:
-                                raise UserError(f"{path}, line {reader.line_num}: a second row of {task} at step {step}")
-                            mean, std, runs = _finite(row["mean"]), _finite(row["std"]), int(row["runs"])
-                            if std < 0 or runs < 1:
-                                raise ValueError
-                            points[step] = (mean, std, runs)
-                        continue
-                    scale = 100.0 if value == "success" and float(row[value]) > 1.0 else 1.0  # TD-MPC2 success in %
-                    points[step][row["seed"]] = _finite(row[value]) / scale
-                except UserError:
-                    raise
-                except (TypeError, ValueError):
-                    what = "finite numbers, std >= 0 and runs a whole number >= 1" if kind == "table" else "finite numbers"
-                    raise UserError(f"{path}, line {reader.line_num}: expected {what}: {row}") from None
+                return {"table": _table(reader, path, task)}
+            value = next((c for c in ("return", "reward", "success") if c in columns), None)
+            if value is not None and {"step", "seed"} <= columns:
+                return {"curve": _curve(reader, path, value)}
+            raise UserError(f"{path}: expected columns seed,step,return, step,reward|success,seed or "
+                            f"task,step,mean,std,runs; got {','.join(reader.fieldnames or [])}")
     except (UnicodeDecodeError, csv.Error) as e:
         raise UserError(f"{path}: not a UTF-8 CSV file ({e})") from None
-    if not points:
-        raise UserError(f"{path}: no row of task {task}" if kind == "table" else f"{path}: no rows")
-    return {kind: dict(points)}
+
+
+def _table(reader, path, task):
+    names, table = (task, task.split(":", 1)[-1]), {}
+    for row in (r for r in reader if r["task"] in names):
+        step, mean, std, runs = _parsed(reader, path, row, _table_row,
+                                        "finite numbers, std >= 0 and runs a whole number >= 1")
+        if step in table:
+            raise UserError(f"{path}, line {reader.line_num}: a second row of {task} at step {step}")
+        table[step] = (mean, std, runs)
+    if not table:
+        raise UserError(f"{path}: no row of task {task}")
+    return table
+
+
+def _table_row(row):
+    step, mean, std, runs = int(float(row["step"])), _finite(row["mean"]), _finite(row["std"]), int(row["runs"])
+    if std < 0 or runs < 1:
+        raise ValueError(row)
+    return step, mean, std, runs
+
+
+def _curve(reader, path, value):
+    curve = defaultdict(dict)
+    for row in reader:
+        step, x = _parsed(reader, path, row, lambda r: (int(float(r["step"])), _finite(r[value])), "finite numbers")
+        curve[step][row["seed"]] = x / 100.0 if value == "success" and x > 1.0 else x  # TD-MPC2 success in %
+    if not curve:
+        raise UserError(f"{path}: no rows")
+    return dict(curve)
+
+
+def _parsed(reader, path, row, parse, expected):
+    """parse(row), or a UserError naming the file, the line and what was `expected`."""
+    try:
+        return parse(row)
+    except (TypeError, ValueError):
+        raise UserError(f"{path}, line {reader.line_num}: expected {expected}: {row}") from None

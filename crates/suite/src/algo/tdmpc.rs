@@ -243,17 +243,8 @@ impl Algorithm for Tdmpc {
         named.push(("replay_max_priority".into(), Tensor::from_slice(&[max_priority])));
         named.push(("seeded".into(), Tensor::from_slice(&[i64::from(self.seeded)])));
         if let Some(o) = &self.owed {
-            let owed = [
-                o.ret,
-                o.length as f64,
-                o.updates as f64,
-                o.done as f64,
-                o.sums[0],
-                o.sums[1],
-                o.sums[2],
-                o.sums[3],
-                o.sums[4],
-            ];
+            let owed: Vec<f64> =
+                [o.ret, o.length as f64, o.updates as f64, o.done as f64].into_iter().chain(o.sums).collect();
             named.push(("owed".into(), Tensor::from_slice(&owed)));
         }
         // Serialised in memory (the checkpoint's size again, briefly), then written by Rust:
@@ -323,16 +314,13 @@ const STATE: &str = "tdmpc.ot";
 fn precisions(cfg: &Config, args: &TrainArgs, resuming: bool) -> Result<(Precision, Precision)> {
     // Only a run with a checkpoint to resume keeps anything; one without starts afresh.
     let began = if resuming { Manifest::resumed_section(&args.out, "precision")? } else { None };
-    let keep = |precision: Precision, part: &str| {
-        let recorded = began.as_ref().and_then(|s| s.get(part)).and_then(Value::as_str).and_then(Precision::parse);
-        match (precision, recorded) {
-            (Precision::Auto, Some(recorded)) => (recorded, recorded == Precision::Bf16),
-            (precision, _) => (precision, false),
-        }
-    };
-    let ((planning, kept_bf16), (update, kept_bf16_update)) =
-        (keep(cfg.precision, "planning"), keep(cfg.update_precision, "update"));
-    if (kept_bf16 || kept_bf16_update) && Precision::Auto.resolve(args.device) != Kind::BFloat16 {
+    let recorded = |part: &str| began.as_ref()?.get(part)?.as_str().and_then(Precision::parse);
+    let keep =
+        |asked: Precision, part: &str| if asked == Precision::Auto { recorded(part).unwrap_or(asked) } else { asked };
+    let (planning, update) = (keep(cfg.precision, "planning"), keep(cfg.update_precision, "update"));
+    let kept_bf16 =
+        [(cfg.precision, planning), (cfg.update_precision, update)].contains(&(Precision::Auto, Precision::Bf16));
+    if kept_bf16 && Precision::Auto.resolve(args.device) != Kind::BFloat16 {
         eprintln!(
             "note: {} began in bf16 (`auto` on a machine with fast bf16 products) and goes on in bf16, \
              for which this CPU (no AMX or AVX512-BF16) has no fast path",

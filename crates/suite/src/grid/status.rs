@@ -39,12 +39,14 @@ pub fn status(suite: &Suite) -> Result<String> {
                 (suite.env_steps, score)
             }
             CellState::Partial { env_step, resumes_from } => {
-                let from = match resumes_from.and_then(|p| p.env_step.map(|s| (s, p.interrupted_updates))) {
-                    None => "the start".to_string(),
-                    Some((step, None)) => format!("env step {step}"),
-                    Some((step, Some(done))) => {
+                let from = match resumes_from {
+                    Some(run::ResumePoint { env_step: Some(step), interrupted_updates: None }) => {
+                        format!("env step {step}")
+                    }
+                    Some(run::ResumePoint { env_step: Some(step), interrupted_updates: Some(done) }) => {
                         format!("env step {step}, inside the next episode's updates ({done} done)")
                     }
+                    _ => "the start".to_string(),
                 };
                 (*env_step, format!("resumes from {from}"))
             }
