@@ -94,7 +94,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Action repeat (default: the TD-MPC reference's for the task).
-        #[arg(long, value_parser = positive::<usize>())]
+        #[arg(long, value_parser = count::<usize>(1_000))]
         action_repeat: Option<usize>,
     },
     /// Train one agent on one task and write DIR/{manifest.json,eval.csv,train.csv}; an
@@ -110,25 +110,25 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Budget in env steps (agent steps x action repeat).
-        #[arg(long, default_value_t = 100_000)]
+        #[arg(long, default_value_t = 100_000, value_parser = count::<u64>(suite::args::MAX_ENV_STEPS))]
         env_steps: u64,
         #[arg(long, value_name = "DIR")]
         out: PathBuf,
         /// Evaluate every this many env steps (and at 0 and at the end).
-        #[arg(long, default_value_t = suite::protocol::EVAL_EVERY_ENV_STEPS, value_parser = positive::<u64>())]
+        #[arg(long, default_value_t = suite::protocol::EVAL_EVERY_ENV_STEPS, value_parser = count::<u64>(suite::args::MAX_ENV_STEPS))]
         eval_every: u64,
-        #[arg(long, default_value_t = suite::protocol::EVAL_EPISODES, value_parser = positive::<usize>())]
+        #[arg(long, default_value_t = suite::protocol::EVAL_EPISODES, value_parser = count::<usize>(suite::args::MAX_EVAL_EPISODES))]
         eval_episodes: usize,
         /// Evaluation episodes run side by side, one planning call per step for all of them
         /// (default: all; 1 runs them one after another, with the same results).
-        #[arg(long, value_parser = positive::<usize>())]
+        #[arg(long, value_parser = count::<usize>(suite::args::MAX_EVAL_EPISODES))]
         eval_envs: Option<usize>,
         /// Override a config key, e.g. --set horizon=3 (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_key_value)]
         set: Vec<(String, String)>,
         /// Torch threads (default: one per core that other processes leave idle; a resumed
         /// run keeps its own).
-        #[arg(long, value_parser = positive::<usize>())]
+        #[arg(long, value_parser = count::<usize>(suite::args::MAX_THREADS))]
         threads: Option<usize>,
         /// The suite name written into the CSV rows.
         #[arg(long, default_value = "train", value_parser = parse_suite_name)]
@@ -153,10 +153,10 @@ enum Command {
         #[arg(long, value_enum, default_value_t = Executor::Local)]
         executor: Executor,
         /// Cells run at once (default: one per core; local only).
-        #[arg(long, value_parser = positive::<usize>())]
+        #[arg(long, value_parser = count::<usize>(suite::args::MAX_THREADS))]
         jobs: Option<usize>,
         /// Torch threads per cell (default: 1; see results/perf/README.md).
-        #[arg(long, value_parser = positive::<usize>())]
+        #[arg(long, value_parser = count::<usize>(suite::args::MAX_THREADS))]
         threads_per_job: Option<usize>,
         /// Discard and rerun the cells whose config changed since their results were written.
         #[arg(long)]
@@ -169,7 +169,7 @@ enum Command {
         suite: PathBuf,
         #[arg(long)]
         index: usize,
-        #[arg(long, default_value_t = 1, value_parser = positive::<usize>())]
+        #[arg(long, default_value_t = 1, value_parser = count::<usize>(suite::args::MAX_THREADS))]
         threads: usize,
     },
     /// Run the cells a queue file lists (cells of several suites, in priority order) one after
@@ -178,7 +178,7 @@ enum Command {
     Queue {
         queue: PathBuf,
         /// Torch threads of the cell running (1 beside other work, 2 alone on 2 cores).
-        #[arg(long, default_value_t = 1, value_parser = positive::<usize>())]
+        #[arg(long, default_value_t = 1, value_parser = count::<usize>(suite::args::MAX_THREADS))]
         threads: usize,
         /// Print each cell's state and run nothing.
         #[arg(long)]
@@ -202,7 +202,7 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         at: Vec<u64>,
         /// Bootstrap replications for the confidence intervals.
-        #[arg(long, default_value_t = 2000, value_parser = positive::<usize>())]
+        #[arg(long, default_value_t = 2000, value_parser = count::<usize>(1_000_000))]
         reps: usize,
         /// Seed of the bootstrap.
         #[arg(long, default_value_t = 0)]
@@ -225,12 +225,12 @@ enum Command {
         /// a `@pixels` task times the pixel agent).
         #[arg(long = "task", default_values_t = ["dmc:cartpole-swingup".to_string(), "dmc:walker-walk".to_string()])]
         tasks: Vec<String>,
-        #[arg(long, value_delimiter = ',', default_values_t = [1usize, 2], value_parser = positive::<usize>())]
+        #[arg(long, value_delimiter = ',', default_values_t = [1usize, 2], value_parser = count::<usize>(suite::args::MAX_THREADS))]
         threads: Vec<usize>,
         #[arg(long, value_delimiter = ',', value_parser = parse_precision, default_value = "fp32,bf16")]
         precision: Vec<tdmpc::Precision>,
         /// Timed repetitions per measurement (the median is reported).
-        #[arg(long, default_value_t = 15, value_parser = positive::<usize>())]
+        #[arg(long, default_value_t = 15, value_parser = count::<usize>(10_000))]
         reps: usize,
         /// cpu, cuda or cuda:N.
         #[arg(long, default_value = "cpu")]
@@ -265,10 +265,10 @@ struct SlurmArgs {
     #[arg(long)]
     time: Option<String>,
     /// CPUs per array task, which are also the cell's torch threads (default: --threads-per-job, else 1).
-    #[arg(long, value_parser = positive::<usize>())]
+    #[arg(long, value_parser = count::<usize>(suite::args::MAX_THREADS))]
     cpus_per_task: Option<usize>,
     /// GPUs per array task.
-    #[arg(long, value_parser = positive::<usize>())]
+    #[arg(long, value_parser = count::<usize>(64))]
     gpus_per_task: Option<usize>,
     /// Memory per task's node, as sbatch takes it (e.g. 8G).
     #[arg(long)]
@@ -277,10 +277,10 @@ struct SlurmArgs {
     #[arg(long)]
     account: Option<String>,
     /// At most this many array tasks at once.
-    #[arg(long, value_parser = positive::<usize>())]
+    #[arg(long, value_parser = count::<usize>(1_000_000))]
     array_parallelism: Option<usize>,
     /// Seconds before the time limit at which a task stops, keeping its checkpoint, and requeues itself.
-    #[arg(long, value_name = "SECONDS", default_value_t = suite::grid::SlurmOptions::SIGNAL_BEFORE_S, value_parser = positive::<u64>())]
+    #[arg(long, value_name = "SECONDS", default_value_t = suite::grid::SlurmOptions::SIGNAL_BEFORE_S, value_parser = count::<u64>(86_400))]
     signal_before: u64,
     /// A further sbatch option for every task, e.g. --sbatch-arg=--qos=long (repeatable).
     #[arg(long = "sbatch-arg", value_name = "OPTION", allow_hyphen_values = true)]
@@ -341,10 +341,11 @@ impl VideoArgs {
     }
 }
 
-/// A count that must be at least 1: zero threads, jobs, episodes or repetitions is refused
-/// rather than quietly read as one.
-fn positive<T: TryFrom<u64> + Clone + Send + Sync + 'static>() -> clap::builder::RangedU64ValueParser<T> {
-    clap::builder::RangedU64ValueParser::<T>::new().range(1..)
+/// A count in 1..=max: zero threads, jobs, episodes or repetitions is refused rather than
+/// quietly read as one, and a typo's extra digits before anything is made (100000 threads
+/// overflowed the stack while libtorch made them).
+fn count<T: TryFrom<u64> + Clone + Send + Sync + 'static>(max: u64) -> clap::builder::RangedU64ValueParser<T> {
+    clap::builder::RangedU64ValueParser::<T>::new().range(1..=max)
 }
 
 fn parse_suite_name(text: &str) -> Result<String, String> {
@@ -395,10 +396,16 @@ fn run(cli: Cli) -> Result<()> {
                 Some(f) => vec![parse_family(&f)?],
             };
             gym::python::init(cli.venv.as_deref())?;
+            // Each id a module registers is listed as it is used: gym:<module>:<id>.
+            let mut own = std::collections::BTreeSet::new();
             for module in &modules {
+                let before = gym::python::task_ids(Family::Gym)?;
                 gym::python::import_env_module(module)?;
+                for id in gym::python::task_ids(Family::Gym)?.into_iter().filter(|id| !before.contains(id)) {
+                    own.insert(id.replacen("gym:", &format!("gym:{module}:"), 1));
+                }
             }
-            envs(&families)
+            envs(&families, &own.into_iter().collect::<Vec<_>>())
         }
         Command::Train {
             task,
@@ -495,13 +502,13 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Queue { queue, threads, status } => {
             let queue = suite::grid::Queue::load(&queue)?;
+            gym::python::init(cli.venv.as_deref())?;
             if status {
-                println!("{}", queue.status());
+                println!("{}", queue.status()?);
                 return Ok(());
             }
-            gym::python::init(cli.venv.as_deref())?;
             let summary = suite::grid::queue::run(&queue, threads, cli.venv.clone())?;
-            println!("{}", queue.status());
+            println!("{}", queue.status()?);
             if summary.interrupted {
                 bail!("interrupted; rerun the same command to resume");
             }
@@ -513,7 +520,11 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Status { suite } => {
-            print!("{}", suite::grid::status(&suite::grid::Suite::load(&suite)?)?);
+            // Checked as `grid` checks it, so that status tells what grid would refuse.
+            let suite = suite::grid::Suite::load(&suite)?;
+            gym::python::init(cli.venv.as_deref())?;
+            suite.validate()?;
+            print!("{}", suite::grid::status(&suite)?);
             Ok(())
         }
         Command::Report { runs, out, reference, at, reps, seed } => {
@@ -527,6 +538,9 @@ fn run(cli: Cli) -> Result<()> {
             }
             for (path, why) in written.left_out {
                 eprintln!("note: {} {why}: left out of the report", path.display());
+            }
+            for note in written.notes {
+                eprintln!("note: {note}");
             }
             Ok(())
         }
@@ -593,10 +607,18 @@ fn dims(space: &Space) -> String {
     }
 }
 
-fn envs(families: &[Family]) -> Result<()> {
+/// The task ids of `families`, those that imported modules registered as `own` ids
+/// (gym:<module>:<id>) in place of their plain gym:<id>.
+fn envs(families: &[Family], own: &[String]) -> Result<()> {
     println!("task\tobs_dim\taction_dim\taction_repeat");
+    let plain = |id: &str| id.rsplit_once(':').map(|(_, name)| format!("gym:{name}"));
     for &family in families {
-        for id in gym::python::task_ids(family)? {
+        let mut ids = gym::python::task_ids(family)?;
+        if family == Family::Gym {
+            ids.retain(|id| !own.iter().any(|o| plain(o).as_deref() == Some(id.as_str())));
+            ids.extend(own.iter().cloned());
+        }
+        for id in ids {
             let task: TaskId = id.parse()?;
             match gym::PyEnv::make(&task, 0) {
                 Ok(env) => println!(
@@ -636,9 +658,6 @@ fn env_check(task: &TaskId, seed: u64, action_repeat: Option<usize>) -> Result<(
                 println!("episode terminated");
             }
             break;
-        }
-        if length > 10_000_000 {
-            bail!("{task}: no episode end after {length} steps");
         }
     }
     let secs = start.elapsed().as_secs_f64();

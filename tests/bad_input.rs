@@ -63,6 +63,9 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
     };
     let bad_suite = dir.join("bad.toml");
     std::fs::write(&bad_suite, std::fs::read_to_string(&suite).unwrap().replace("env_steps", "env_stepz")).unwrap();
+    let range_suite = dir.join("range.toml");
+    std::fs::write(&range_suite, std::fs::read_to_string(&suite).unwrap() + "\n[algo.tdmpc]\nhorizon = 1000\n")
+        .unwrap();
     let video_suite = dir.join("video.toml");
     std::fs::write(
         &video_suite,
@@ -72,12 +75,13 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
     let out = dir.join("out").to_string_lossy().into_owned();
     let a_file = dir.join("a-file").to_string_lossy().into_owned();
     std::fs::write(&a_file, "not a run").unwrap();
-    let (runs, suite, nan_runs, bad_suite, video_suite) = (
+    let (runs, suite, nan_runs, bad_suite, video_suite, range_suite) = (
         runs.to_str().unwrap(),
         suite.to_str().unwrap(),
         nan_runs.to_str().unwrap(),
         bad_suite.to_str().unwrap(),
         video_suite.to_str().unwrap(),
+        range_suite.to_str().unwrap(),
     );
     let train = |extra: &[&str]| -> Vec<String> {
         let mut args = vec!["train", "--task", "gym:Pendulum-v1", "--env-steps", "100", "--out", out.as_str()];
@@ -89,6 +93,25 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (train(&["--eval-episodes", "0"]), "--eval-episodes"),
         (train(&["--eval-every", "0"]), "--eval-every"),
         (train(&["--eval-envs", "0"]), "--eval-envs"),
+        // Every count has bounds, checked before anything is made (100000 threads overflowed
+        // the stack while libtorch made them, and left a lock file behind).
+        (train(&["--threads", "100000"]), "100000 is not in 1..=1024"),
+        (
+            ["train", "--task", "gym:Pendulum-v1", "--out", &out, "--env-steps", "0"].map(String::from).to_vec(),
+            "--env-steps",
+        ),
+        (
+            ["train", "--task", "gym:Pendulum-v1", "--out", &out, "--env-steps", "100000000000"]
+                .map(String::from)
+                .to_vec(),
+            "is not in 1..=10000000000",
+        ),
+        (train(&["--eval-episodes", "100000"]), "100000 is not in 1..=1000"),
+        (train(&["--set", "horizon=1000"]), "horizon=1000: expected a whole number in 1..=100"),
+        (train(&["--set", "batch_size=10000000"]), "batch_size=10000000: expected a whole number in 1..=100000"),
+        (train(&["--set", "lr=0"]), "lr=0: expected a number in (0, 1]"),
+        (train(&["--set", "mlp_dim=1000000"]), "mlp_dim=1000000: expected a whole number in 1..=16384"),
+        (train(&["--set", "std_schedule=0.5,0.05,99999999999"]), "std_schedule duration=99999999999"),
         (train(&["--checkpoint-minutes", "-1"]), "finite number of minutes >= 0"),
         (train(&["--checkpoint-minutes", "inf"]), "finite number of minutes >= 0"),
         (train(&["--set", "lr=nan"]), "lr=\"nan\": expected a finite number"),
@@ -114,6 +137,10 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (train(&["--algo", "sac", "--set", "batch_size=-5"]), "SAC batch_size=-5: expected a whole number >= 1"),
         (train(&["--algo", "sac", "--set", "gamma=nan"]), "SAC gamma='nan': expected a number in [0, 1]"),
         (train(&["--algo", "sac", "--set", "buffer_size=1e6"]), "(write 1000000.0 as 1000000)"),
+        // SAC's arguments that the suite sets itself: refused with where to set them instead.
+        (train(&["--algo", "sac", "--set", "seed=3"]), "SAC seed: set by the suite, not by --set"),
+        (train(&["--algo", "sac", "--set", "verbose=1"]), "SAC verbose: set by the suite"),
+        (train(&["--algo", "sac", "--set", "device=cuda"]), "SAC device: set by the suite"),
         (
             vec!["train".into(), "--task".into(), "gym:Pendulum-v1".into(), "--out".into(), a_file.clone()],
             "is a file: a run's --out must be a directory",
@@ -125,6 +152,14 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (vec!["envs".into(), "--family".into(), "atari".into()], "use gym, dmc or mw"),
         (vec!["report".into(), format!("{runs}/nowhere")], "nowhere"),
         (vec!["report".into(), runs.into(), "--reps".into(), "0".into(), "--out".into(), out.clone()], "--reps"),
+        (
+            vec!["report".into(), runs.into(), "--reps".into(), "100000000".into(), "--out".into(), out.clone()],
+            "100000000 is not in 1..=1000000",
+        ),
+        (
+            vec!["report".into(), runs.into(), "--out".into(), a_file.clone()],
+            "is a file: the report's --out must be a directory",
+        ),
         (
             vec!["report".into(), runs.into(), "--at".into(), "12345".into(), "--out".into(), out.clone()],
             "no run was evaluated at env step 12345",
@@ -158,6 +193,12 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (vec!["grid".into(), format!("{suite}.missing")], "s.toml.missing"),
         (vec!["grid".into(), suite.into(), "--jobs".into(), "0".into()], "--jobs"),
         (vec!["grid".into(), suite.into(), "--threads-per-job".into(), "0".into()], "--threads-per-job"),
+        (vec!["grid".into(), suite.into(), "--jobs".into(), "100000".into()], "100000 is not in 1..=1024"),
+        (vec!["queue".into(), suite.into(), "--threads".into(), "5000".into()], "5000 is not in 1..=1024"),
+        // A bad suite is refused as grid refuses it by status and by a cell alone, which makes nothing.
+        (vec!["grid".into(), range_suite.into()], "range.toml:8:1: tdmpc overrides for gym:Pendulum-v1"),
+        (vec!["status".into(), range_suite.into()], "horizon=1000: expected a whole number in 1..=100"),
+        (vec!["cell".into(), range_suite.into(), "--index".into(), "0".into()], "horizon=1000"),
         (vec!["grid".into(), bad_suite.into()], "env_stepz"),
         (vec!["grid".into(), video_suite.into()], "video_size and video_fps need video = true"),
         (vec!["cell".into(), suite.into(), "--index".into(), "99".into()], "no cell 99: the suite has 1 cells"),
@@ -174,7 +215,8 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
     ];
     let before = snapshot(&dir);
     for (args, expected) in &cases {
-        let output = Command::new(env!("CARGO_BIN_EXE_tdmpc-bench")).args(args).output().unwrap();
+        // In `dir`, so that a suite's runs/ would land there (and be seen).
+        let output = Command::new(env!("CARGO_BIN_EXE_tdmpc-bench")).args(args).current_dir(&dir).output().unwrap();
         let said = text(&output);
         let code = output.status.code();
         assert!(code == Some(1) || code == Some(2), "{args:?}: exit {code:?}: {said}");

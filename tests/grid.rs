@@ -118,6 +118,10 @@ fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
     let refused = run(&["grid"], &suite);
     assert!(!refused.status.success());
     assert!(text(&refused).contains("config of 2 cell(s) changed") && text(&refused).contains("--force"));
+    // status shows what grid would refuse: those cells are stale, not done.
+    let status = text(&run(&["status"], &suite));
+    assert_eq!((status.matches(" stale ").count(), status.matches(" done ").count()), (2, 2), "{status}");
+    assert!(status.contains("its config changed since it ran: grid --force"), "{status}");
     let forced = run(&["grid", "--force"], &suite);
     assert!(forced.status.success(), "{}", text(&forced));
     assert!(text(&forced).contains("2 already done, 2 to run"), "{}", text(&forced));
@@ -222,13 +226,37 @@ fn bad_suite_files_fail_before_any_cell_starts() {
             good.replace(r#"tasks = ["gym:Pendulum-v1"]"#, r#"tasks = ["gym:Pendulum-v1", "gym:Pendulum-v1"]"#),
             "bad.toml:2:29: the task gym:Pendulum-v1 is listed twice",
         ),
+        // Every count has bounds, refused at its line.
+        (
+            good.replace("env_steps = 200", "env_steps = 0"),
+            "bad.toml:5:13: env_steps = 0: expected a whole number in 1..",
+        ),
+        (good.replace("eval_episodes = 2", "eval_episodes = 100000"), "bad.toml:7:17: eval_episodes = 100000"),
+        (good.replace("iterations = 2", "iterations = 1000"), "bad.toml:18:1: tdmpc overrides for gym:Pendulum-v1"),
+        (good.replace("iterations = 2", "iterations = 1000"), "iterations=1000: expected a whole number in 1..=100"),
+        // A bad key is shown at its own line, not at every line of its table.
+        (good.replace("iterations = 2", "iterations = 2\nhorizn = 3"), "bad.toml:19:1: tdmpc overrides"),
+        (good.replace("num_samples = 32", "num_samples = 2"), "bad.toml:12:1: tdmpc overrides"),
+        // SAC's keys that the suite sets itself, with where to set them instead.
+        (
+            good.replace(r#"algos = ["tdmpc"]"#, r#"algos = ["tdmpc", "sac"]"#)
+                .replace("learning_starts = 200", "learning_starts = 200\nseed = 3"),
+            "SAC seed: set by the suite, not by --set or a suite's [algo.sac] table: the run's seed seeds SAC",
+        ),
     ];
     for (text_of_suite, expected) in cases {
         std::fs::write(&path, &text_of_suite).unwrap();
-        let out = run(&["grid"], &path);
-        assert!(!out.status.success());
-        assert!(text(&out).contains(expected), "expected {expected:?} in: {}", text(&out));
-        assert!(!dir.join("runs").exists(), "no cell started");
+        // grid, status and a cell alone refuse the same suite the same way, and start nothing
+        // (but for a GPU that this machine lacks: status may be asked on a login node without one).
+        let status: &[&str] = if expected.contains("CUDA device") { &["grid"] } else { &["status"] };
+        // A cell checks its own task and overrides: a SAC cell where the suite has them.
+        let cell = if text_of_suite.contains(r#""sac"]"#) { "2" } else { "0" };
+        for command in [&["grid"][..], status, &["cell", "--index", cell]] {
+            let out = run(command, &path);
+            assert!(!out.status.success(), "{command:?}: {}", text(&out));
+            assert!(text(&out).contains(expected), "{command:?}: expected {expected:?} in: {}", text(&out));
+            assert!(!dir.join("runs").exists(), "{command:?}: no cell started");
+        }
     }
     let out = run(&["cell", "--index", "7"], &dir.join("tiny.toml"));
     assert!(text(&out).contains("no cell 7: the suite has 2 cells (0-1)"), "{}", text(&out));

@@ -343,3 +343,48 @@ fn one_seed_reads_as_one_and_an_unknown_schema_is_refused() {
     let said = text(&result);
     assert!(!result.status.success() && said.contains("rows of schema 9: this build reads schemas 1 to 2"), "{said}");
 }
+
+/// What the reader of a report should know is said in summary.md and on stderr: seeds of one
+/// cell that ran different budgets, and `--reference published` without a curve of these
+/// runs (the report is written all the same). `check` says when the new runs end before the
+/// baseline's last step; `--out` that is a file is refused before anything is read.
+#[test]
+fn reports_say_what_their_reader_should_know() {
+    let dir = tempdir("report", "notes");
+    let runs = dir.join("runs");
+    for (seed, steps) in [(1, &[0, 500, 1000][..]), (2, &[0, 500])] {
+        write_run(&runs, "gym:Pendulum-v1", "tdmpc", seed, steps, &[-1000.0, -500.0, -200.0][..steps.len()]);
+        let mut manifest = committed_manifest("baselines/smoke/gym-Pendulum-v1/tdmpc/seed_1");
+        manifest["seed"] = seed.into();
+        manifest["env_steps"] = (*steps.last().unwrap()).into();
+        let dir = runs.join("gym-Pendulum-v1/tdmpc").join(format!("seed_{seed}"));
+        std::fs::write(dir.join("manifest.json"), manifest.to_string()).unwrap();
+    }
+    let report = dir.join("report");
+    let out = bench(&["report", runs.to_str().unwrap(), "--reference", "published", "--out", report.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", text(&out));
+    let summary = std::fs::read_to_string(report.join("summary.md")).unwrap();
+    for note in [
+        "gym:Pendulum-v1 / tdmpc: its seeds ran different budgets (seed 1: 1000, seed 2: 500 env steps)",
+        "--reference published: no published curve of a task and algorithm of these runs, so none is drawn",
+    ] {
+        assert!(summary.contains(note), "{note:?} in summary.md: {summary}");
+        assert!(text(&out).contains(note), "{note:?} on stderr: {}", text(&out));
+    }
+
+    let short = dir.join("short");
+    write_run(&short, "gym:Pendulum-v1", "tdmpc", 1, &[0, 500], &[-1000.0, -500.0]);
+    let out = bench(&["check", short.to_str().unwrap(), "--baseline", runs.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out).contains("MISSING (the new runs end at env step 500, before the baseline's last, 1000)"),
+        "{}",
+        text(&out)
+    );
+
+    let file = dir.join("a-file");
+    std::fs::write(&file, "mine").unwrap();
+    let out = bench(&["report", runs.to_str().unwrap(), "--out", file.to_str().unwrap()]);
+    assert!(!out.status.success() && text(&out).contains("is a file: the report's --out must be a directory"));
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "mine");
+}

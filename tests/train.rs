@@ -58,6 +58,38 @@ fn eval_mean(rows: &[Vec<String>], env_step: &str) -> f64 {
     returns.iter().sum::<f64>() / returns.len() as f64
 }
 
+/// What a run's settings will do that its user may not expect is said at its start and kept
+/// in its manifest: a budget that is no multiple of the action repeat, evaluations more often
+/// than episodes end, seed steps that reach the budget, more threads than cores.
+#[test]
+fn a_run_says_what_its_settings_will_do() {
+    let dir = tempdir("notes");
+    let cores = std::thread::available_parallelism().unwrap().get();
+    let threads = (cores + 1).to_string();
+    let out = Command::new(env!("CARGO_BIN_EXE_tdmpc-bench"))
+        .args(["train", "--task", "gym:Pendulum-v1", "--threads", &threads, "--env-steps", "201", "--eval-every"])
+        .args(["100", "--eval-episodes", "1", "--set", "action_repeat=2", "--out"])
+        .arg(&dir)
+        .args(SMALL)
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{said}");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    let notes: Vec<&str> = manifest["notes"].as_array().unwrap().iter().map(|n| n.as_str().unwrap()).collect();
+    for expected in [
+        "env_steps 201 is no multiple of the action repeat 2: the run stops at 200 env steps (100 agent steps)",
+        "eval_every 100 is shorter than an episode (200 env steps)",
+        "seed_steps = 1000 agent steps of random actions reach the budget of 100 agent steps",
+        &format!("{threads} threads on {cores} cores"),
+    ] {
+        assert_eq!(notes.iter().filter(|n| n.contains(expected)).count(), 1, "{expected:?} in {notes:?}");
+        assert!(said.contains(&format!("note: {expected}")), "{expected:?} in: {said}");
+    }
+    assert_eq!(notes.len(), 4, "{notes:?}");
+}
+
 #[test]
 fn tdmpc_learns_pendulum() {
     let dir = tempdir("learn");

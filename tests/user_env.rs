@@ -22,8 +22,12 @@ fn a_module_registered_env_is_a_task_and_bad_ones_say_why() {
     let ok = bench(&["env-check", "gym:myenvs:MyLine-v0", "--seed", "1"]);
     assert!(ok.status.success(), "{}", text(&ok));
     assert!(text(&ok).contains("episode length: 50 agent steps"), "{}", text(&ok));
+    // Listed and suggested as they are used: with the module that registers them.
     let listed = bench(&["envs", "--family", "gym", "--import", "myenvs"]);
-    assert!(text(&listed).contains("gym:MyLine-v0\t2\t1\t1"), "{}", text(&listed));
+    assert!(text(&listed).contains("gym:myenvs:MyLine-v0\t2\t1\t1"), "{}", text(&listed));
+    assert!(!text(&listed).contains("gym:MyLine-v0"), "{}", text(&listed));
+    let typo = bench(&["env-check", "gym:myenvs:MyLin-v0"]);
+    assert!(text(&typo).contains("did you mean gym:myenvs:MyLine-v0"), "{}", text(&typo));
 
     let missing = bench(&["env-check", "gym:nosuchmodule:MyLine-v0"]);
     assert!(!missing.status.success());
@@ -76,6 +80,14 @@ fn train_briefly(
     bench(&[&args[..], &rest[..], reduced].concat())
 }
 
+/// A small TD-MPC on `task` into `out`, one evaluation episode, 100 random seed steps, then `extra`.
+fn tiny_tdmpc(task: &str, out: &Path, extra: &[&str]) -> Output {
+    let out = out.to_str().unwrap();
+    let args = ["train", "--algo", "tdmpc", "--task", task, "--eval-episodes", "1", "--threads", "1", "--out", out];
+    let small = ["--set", "seed_steps=100", "--set", "num_samples=32", "--set", "num_elites=4"];
+    bench(&[&args[..], &small, extra].concat())
+}
+
 #[test]
 fn tdmpc_and_sac_train_on_a_users_env_with_the_usual_rows() {
     let dir = tempdir("user-env", "train");
@@ -119,12 +131,100 @@ fn the_env_contract_holds_both_ways() {
             "gym:myenvs:VectorReward-v0",
             "gym:myenvs:VectorReward-v0 returned a reward of shape (2,) at step 1 of the episode",
         ),
+        (
+            "gym:myenvs:Forever-v0",
+            "gym:myenvs:Forever-v0: an episode has run 10000 env steps without ending, and the env has no time limit",
+        ),
+        (
+            "gym:myenvs:LoudFrames-v0@pixels",
+            "gym:myenvs:LoudFrames-v0 rendered a frame of float32 with values in [0.0, 255.0]: a frame is uint8",
+        ),
     ] {
         let out = bench(&["env-check", task, "--seed", "1"]);
         let message = text(&out);
         assert!(!out.status.success() && message.contains(says), "{task}: {message}");
         assert!(!message.contains("Traceback") && !message.contains("panicked"), "{task}: {message}");
     }
+}
+
+/// Episodes: a frame of floats in [0, 1] is scaled to bytes (not cast to a black image), and
+/// episodes too short for TD-MPC's sequences fail the run with why, instead of a run that
+/// never updates and reports success.
+#[test]
+fn float_frames_are_scaled_and_too_short_episodes_are_refused() {
+    let floats = bench(&["env-check", "gym:myenvs:FloatFrames-v0@pixels,size=32", "--seed", "1"]);
+    // The frame's first row is 0.5 in every channel: 128 as a byte.
+    assert!(text(&floats).contains("(first: [128.0, 128.0, 128.0"), "{}", text(&floats));
+    let dir = tempdir("user-env", "short");
+    let run = train_briefly(&dir.join("tdmpc"), "tdmpc", "gym:myenvs:Blink-v0", (300, 300, 1), 100);
+    let message = text(&run);
+    assert!(!run.status.success(), "{message}");
+    assert!(
+        message.contains("gym:myenvs:Blink-v0: TD-MPC learns from sequences of horizon + 1 = 6 consecutive states")
+            && message.contains("the last was 3 agent steps"),
+        "{message}"
+    );
+    // A horizon whose sequences the episodes hold (3 steps, time-limited: horizon 2) learns.
+    let out = dir.join("horizon-2");
+    let learns = tiny_tdmpc("gym:myenvs:Blink-v0", &out, &["--env-steps", "300", "--set", "horizon=2"]);
+    assert!(learns.status.success(), "{}", text(&learns));
+    let train = std::fs::read_to_string(out.join("train.csv")).unwrap();
+    assert!(train.lines().skip(1).any(|row| row.split(',').nth(10).is_some_and(|u| u != "0")), "it updated: {train}");
+}
+
+/// Seeds align where episodes end at different lengths: TD-MPC evaluates after the episode in
+/// which each evaluation step falls, so the env steps of its evaluations differ per seed;
+/// eval.csv records the nominal step (the multiple of eval_every) beside, and `report` aligns
+/// the seeds on it, every point with both seeds.
+#[test]
+fn seeds_of_an_env_with_terminations_align_on_the_nominal_step() {
+    let dir = tempdir("user-env", "uneven");
+    let mut at_nominal: Vec<Vec<(String, String)>> = Vec::new();
+    for seed in ["1", "2"] {
+        let out = dir.join("runs").join(format!("seed_{seed}"));
+        let run = tiny_tdmpc(
+            "gym:myenvs:Uneven-v0",
+            &out,
+            &[
+                "--seed",
+                seed,
+                "--env-steps",
+                "400",
+                "--eval-every",
+                "100",
+                "--set",
+                "mlp_dim=32",
+                "--set",
+                "batch_size=32",
+            ],
+        );
+        assert!(run.status.success(), "{}", text(&run));
+        let eval = std::fs::read_to_string(out.join("eval.csv")).unwrap();
+        // (nominal_step, env_step) of each evaluation
+        let steps = eval.lines().skip(1).map(|row| {
+            let columns: Vec<&str> = row.split(',').collect();
+            (columns[5].to_string(), columns[6].to_string())
+        });
+        at_nominal.push(steps.collect());
+    }
+    let nominal = |rows: &[(String, String)]| rows.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(nominal(&at_nominal[0]), ["0", "100", "200", "300", "400"]);
+    assert_eq!(nominal(&at_nominal[0]), nominal(&at_nominal[1]));
+    assert_ne!(at_nominal[0], at_nominal[1], "the seeds' episodes end at other env steps: {at_nominal:?}");
+    let report = dir.join("report");
+    let out = bench(&["report", dir.join("runs").to_str().unwrap(), "--out", report.to_str().unwrap(), "--reps", "50"]);
+    assert!(out.status.success(), "{}", text(&out));
+    let aggregate = std::fs::read_to_string(report.join("aggregate.csv")).unwrap();
+    // (env_step, n_seeds) of each point
+    let points: Vec<(&str, &str)> = aggregate
+        .lines()
+        .skip(1)
+        .map(|row| {
+            let columns: Vec<&str> = row.split(',').collect();
+            (columns[3], columns[4])
+        })
+        .collect();
+    assert_eq!(points, [("0", "2"), ("100", "2"), ("200", "2"), ("300", "2"), ("400", "2")], "{aggregate}");
 }
 
 /// Every path below `dir`, sorted.

@@ -55,6 +55,10 @@ def _as_pixels(x):
     return np.ascontiguousarray(np.asarray(x, dtype=np.uint8).reshape(-1))
 
 
+# dm_control's suite tasks end every episode by a time limit at 1000 steps (their 20 or 25 s).
+DMC_EPISODE_STEPS = 1000
+
+
 class DMControl(gym.Env):
     """A dm_control suite task with Gymnasium semantics.
 
@@ -377,17 +381,33 @@ def _rendering(env_id, task_id, size):
     return env
 
 
-def _resized(frame, width, height):
-    frame = np.asarray(frame, dtype=np.uint8)
+def _resized(frame, width, height, task_id):
+    frame = _as_bytes(np.asarray(frame), task_id)
     if frame.ndim == 2:  # grayscale
         frame = np.stack([frame] * 3, axis=-1)
     if frame.ndim != 3 or frame.shape[2] < 3:
-        raise UserError(f"rendered a frame of shape {frame.shape}, not height x width x RGB")
+        raise UserError(f"{task_id} rendered a frame of shape {frame.shape}, not height x width x RGB")
     if frame.shape[:2] != (height, width):
         from PIL import Image
 
         frame = np.asarray(Image.fromarray(frame[..., :3]).resize((width, height), Image.BILINEAR))
     return np.ascontiguousarray(frame[..., :3])
+
+
+def _as_bytes(frame, task_id):
+    """A rendered frame as uint8: floats in [0, 1] (as some renderers give them) scaled to
+    0..255, integers in 0..255 as they are; anything else is refused, never cast into a black
+    or wrapped-around image."""
+    if frame.dtype == np.uint8:
+        return frame
+    kind = np.issubdtype(frame.dtype, np.floating), np.issubdtype(frame.dtype, np.integer)
+    if kind[0] and frame.size and np.all(np.isfinite(frame)) and frame.min() >= 0.0 and frame.max() <= 1.0:
+        return np.rint(frame * 255.0).astype(np.uint8)
+    if kind[1] and frame.size and frame.min() >= 0 and frame.max() <= 255:
+        return frame.astype(np.uint8)
+    values = f"values in [{frame.min()}, {frame.max()}]" if frame.size and (kind[0] or kind[1]) else "no numbers"
+    raise UserError(f"{task_id} rendered a frame of {frame.dtype} with {values}: a frame is uint8 in 0..255 "
+                    f"or floats in [0, 1] (scaled to 0..255)")
 
 
 # Images as observations: the classic preprocessing pipeline, in this order (each step
@@ -435,7 +455,7 @@ class RenderAt(gym.Wrapper):
         if own is None and camera is not None:
             raise UserError(f"{task_id}: camera={camera} is not supported: a Gymnasium env renders from its own camera "
                             f"(choose it with the env's own arguments); camera= is for dmc: and mw: tasks")
-        self._own = own
+        self._own, self._task_id = own, task_id
 
     @property
     def render_mode(self):
@@ -447,8 +467,8 @@ class RenderAt(gym.Wrapper):
         else:
             frame = self.env.render()
             if frame is None:
-                raise UserError("rendered nothing")
-        return _resized(frame, self._size, self._size)
+                raise UserError(f"{self._task_id} rendered nothing")
+        return _resized(frame, self._size, self._size, self._task_id)
 
 
 class Binarize(gym.ObservationWrapper):
@@ -490,6 +510,8 @@ def with_pixels(env, task_id, options):
     env = RenderAt(env, o["size"], o["camera"], task_id)
     try:
         env = gym.wrappers.AddRenderObservation(env, render_only=True)
+    except UserError:
+        raise
     except Exception as e:  # noqa: BLE001 - whatever stops rendering, the user needs its message
         raise UserError(f"{task_id} cannot render, so it has no pixel observations: {type(e).__name__}: {e}"
                         f"{_gl_hint(e)}") from None
@@ -499,6 +521,22 @@ def with_pixels(env, task_id, options):
         env = Binarize(env, o["binarize"])
     env = gym.wrappers.FrameStackObservation(env, o["frames"], padding_type="reset")
     return ChannelsFirst(env)
+
+
+# The longest episode, in env steps, of an env without a time limit before the bridge calls it
+# unending, so that an env that never ends fails with a message instead of hanging a run or
+# env-check (DMControl's and Gymnasium's MuJoCo episodes are 1000 steps, Meta-World's 200; an
+# env with longer ones registers its max_episode_steps, which lifts this).
+UNENDING_EPISODE_STEPS = 10_000
+
+
+def _time_limit(env):
+    """The env's time limit in env steps; None where it has none of its own."""
+    if isinstance(env.unwrapped, DMControl):
+        return DMC_EPISODE_STEPS
+    if isinstance(env.unwrapped, MetaWorldTask):
+        return MW_EPISODE_STEPS
+    return getattr(env.spec, "max_episode_steps", None) if env.spec is not None else None
 
 
 def protocol(task_id):
@@ -519,11 +557,11 @@ def protocol(task_id):
             "success": "info['success'] at the last step of the episode",
         }
     if family == "dmc":
-        return {"episode_env_steps": 1000, "episode_end": "truncation (a time limit)", "success": "none"}
-    env = make(task_id)
-    limit = getattr(env.spec, "max_episode_steps", None) if env.spec is not None else None
-    return {"episode_env_steps": limit, "episode_end": "the environment's own termination and time limit",
-            "success": "info['success'] where the environment sets it"}
+        return {"episode_env_steps": DMC_EPISODE_STEPS, "episode_end": "truncation (a time limit)", "success": "none"}
+    limit = _time_limit(make(task_id))
+    end = "the environment's own termination and time limit" if limit is not None else \
+        f"the environment's own termination (no time limit: an episode past {UNENDING_EPISODE_STEPS} env steps fails the run)"
+    return {"episode_env_steps": limit, "episode_end": end, "success": "info['success'] where the environment sets it"}
 
 
 class Bridge:
@@ -538,6 +576,9 @@ class Bridge:
     def __init__(self, task_id, seed, render_size=None, pixels=None, repeat=1):
         self.env = make(task_id, seed=seed, render_size=render_size, pixels=pixels, repeat=repeat)
         self._task_id, self._t = task_id, 0
+        # Env steps per bridge step: a pixel env repeats its actions below the pipeline.
+        self._repeat = repeat if pixels is not None else 1
+        self._limit = None if _time_limit(self.env) is not None else UNENDING_EPISODE_STEPS
         self._obs = _as_pixels if pixels is not None else _as_obs
         self.env.action_space.seed(seed)
         self._render_size = render_size
@@ -546,6 +587,8 @@ class Bridge:
             try:
                 self.env.reset(seed=seed)
                 self.render()
+            except UserError:
+                raise
             except Exception as e:  # noqa: BLE001 - whatever stops rendering, the user needs its message
                 raise UserError(f"{task_id} cannot render: {type(e).__name__}: {e}{_gl_hint(e)}") from None
 
@@ -567,6 +610,12 @@ class Bridge:
             action = np.asarray(action, dtype=space.dtype).reshape(space.shape)
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._t += 1
+        if self._limit is not None and self._t * self._repeat >= self._limit and not (terminated or truncated):
+            raise UserError(
+                f"{self._task_id}: an episode has run {self._t * self._repeat} env steps without ending, and the env has "
+                f"no time limit (it was registered without max_episode_steps): training and evaluation need episodes "
+                f"that end. Register it with one, gymnasium.register(..., max_episode_steps=N), or end its episodes "
+                f"in step() (terminated or truncated)")
         if np.ndim(reward) != 0 and np.size(reward) != 1:
             raise UserError(f"{self._task_id} returned a reward of shape {np.shape(reward)} at step {self._t} of the "
                             f"episode: a reward is one number")
@@ -577,8 +626,8 @@ class Bridge:
         own = getattr(self.env.unwrapped, "render_frame", None)
         frame = own(width, height) if own is not None else self.env.render()
         if frame is None:
-            raise UserError("rendered nothing")
-        return _resized(frame, width, height).reshape(-1)
+            raise UserError(f"{self._task_id} rendered nothing")
+        return _resized(frame, width, height, self._task_id).reshape(-1)
 
 
 def _flag(info):

@@ -113,8 +113,9 @@ def _fmt(x, digits=1):
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
-def build(records, out, reps, seed, at_steps, published):
-    """Write aggregate.csv, aggregate_tasks.csv, summary.md and the figures into `out`.
+def build(records, out, reps, seed, at_steps, published, notes):
+    """Write aggregate.csv, aggregate_tasks.csv, summary.md and the figures into `out`;
+    `notes` (what the reader should know of these runs) head summary.md.
 
     published: {task: [{"algo", "beside", "source", "made_with", and "curve": {step: {seed: value}}
     or "table": {step: (mean, std, runs)}}]} from --reference, possibly empty; each is drawn
@@ -186,7 +187,7 @@ def build(records, out, reps, seed, at_steps, published):
 
     improvement = _probability_of_improvement(runs, reps, seed)
     written += _figures(runs, per_task, across, improvement, published, reps, seed, out)
-    written.append(_summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out))
+    written.append(_summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out, notes))
     return written
 
 
@@ -469,8 +470,9 @@ def _save(fig, out, stem):
     return paths
 
 
-def _summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out):
+def _summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out, notes):
     lines = ["# Benchmark report", ""]
+    lines += [f"Note: {note}" for note in notes] + ([""] if notes else [])
     lines.append(
         f"Scores: mean over evaluation episodes of each seed (Meta-World: success rate). Spread over seeds: "
         f"mean ± std, IQM, and 95% stratified-bootstrap CIs (rliable, {reps} reps, seed {seed}). "

@@ -157,12 +157,26 @@ class UserError(ValueError):
     gym::python::to_error)."""
 
 
+# SAC's arguments that the suite sets itself, each with where the user sets it instead.
+SET_BY_THE_SUITE = {
+    "policy": "the suite picks MlpPolicy for state vectors and CnnPolicy for images",
+    "env": "the task is the run's --task (a suite's tasks)",
+    "seed": "the run's seed seeds SAC: use train --seed (a suite's seeds)",
+    "device": "the SAC baselines run SB3 on the CPU",
+    "verbose": "the suite reports progress itself, and the run's rows are in eval.csv and train.csv",
+    "_init_setup_model": "the suite builds the model",
+}
+
+
 def parse_overrides(pairs):
     """[(key, text)] -> SAC keyword arguments. Values are Python literals (3e-4, 'auto',
     [256, 256]); a key that SAC does not take is an error naming the near ones."""
-    known = set(inspect.signature(SAC.__init__).parameters) - {"self", "policy", "env"}
+    known = set(inspect.signature(SAC.__init__).parameters) - {"self"} - set(SET_BY_THE_SUITE)
     kwargs = {}
     for key, text in pairs:
+        if key in SET_BY_THE_SUITE:
+            raise UserError(f"SAC {key}: set by the suite, not by --set or a suite's [algo.sac] table: "
+                            f"{SET_BY_THE_SUITE[key]}")
         if key not in known:
             near = difflib.get_close_matches(key, sorted(known), n=3)
             hint = f"; did you mean {', '.join(near)}?" if near else ""

@@ -16,8 +16,12 @@ pub enum GymError {
     )]
     NoVenv { why: String },
 
-    #[error("the Python interpreter failed to start with venv {venv}: {why}")]
+    #[error("the Python interpreter failed to start with venv {}: {why}", venv.display())]
     PythonInit { venv: PathBuf, why: String },
+
+    /// The interpreter did not start (the message of why: once per process, kept for later calls).
+    #[error("{0}")]
+    NotStarted(String),
 
     /// What the user asked for, refused by our Python with the reason (no traceback).
     #[error("{0}")]

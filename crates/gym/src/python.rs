@@ -36,9 +36,7 @@ static STARTED: OnceLock<std::result::Result<PathBuf, String>> = OnceLock::new()
 /// of the first; asking for a different one then is an error.
 pub fn init(venv: Option<&Path>) -> Result<PathBuf> {
     let started = STARTED.get_or_init(|| start(venv).map_err(|e| e.to_string()));
-    let chosen = started
-        .clone()
-        .map_err(|why| GymError::PythonInit { venv: venv.map(Path::to_path_buf).unwrap_or_default(), why })?;
+    let chosen = started.clone().map_err(GymError::NotStarted)?;
     if let Some(asked) = venv
         && asked.canonicalize().ok().as_deref() != Some(chosen.as_path())
     {
@@ -127,12 +125,52 @@ fn start(explicit: Option<&Path>) -> Result<PathBuf> {
         if Path::new(&prefix).canonicalize().ok().as_deref() != Some(venv.as_path()) {
             return Err(fail(format!("sys.prefix is {prefix}, not the venv (is it built for this Python?)")));
         }
+        let missing = missing_packages(py).map_err(|e| to_error(py, e, "listing the venv's packages"))?;
+        if !missing.is_empty() {
+            return Err(fail(format!(
+                "it lacks {} of python/requirements.txt: rebuild it with `make setup` in the repository (or \
+                 pip install -r python/requirements.txt in it)",
+                missing.join(", ")
+            )));
+        }
         for (name, path, source) in EMBEDDED {
             load_module(py, name, path, source)?;
         }
         Ok(())
     })?;
     Ok(venv)
+}
+
+/// The packages the embedded modules import (python/requirements.txt pins them and their
+/// dependencies), by distribution name.
+const NEEDED: [&str; 11] = [
+    "numpy",
+    "gymnasium",
+    "dm_control",
+    "mujoco",
+    "metaworld",
+    "torch",
+    "stable_baselines3",
+    "rliable",
+    "matplotlib",
+    "pillow",
+    "imageio-ffmpeg",
+];
+
+/// Those of [`NEEDED`] that the interpreter's environment does not have.
+fn missing_packages(py: Python<'_>) -> PyResult<Vec<&'static str>> {
+    let metadata = py.import("importlib.metadata")?;
+    let not_found = metadata.getattr("PackageNotFoundError")?;
+    let mut missing = Vec::new();
+    for name in NEEDED {
+        if let Err(e) = metadata.call_method1("version", (name,)) {
+            if !e.is_instance(py, &not_found) {
+                return Err(e);
+            }
+            missing.push(name);
+        }
+    }
+    Ok(missing)
 }
 
 /// Compile `source` as module `name` (e.g. "tdmpc_bench.envs"), registered in sys.modules and

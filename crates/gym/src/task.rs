@@ -72,18 +72,30 @@ impl TaskId {
     /// Fail unless the environment factory can make this task, naming the near matches. A
     /// user's `gym:<module>:<id>` imports the module first, which registers `<id>`.
     pub fn validate(&self) -> Result<()> {
-        let registered = match (self.family, self.name.rsplit_once(':')) {
-            (Family::Gym, Some((module, id))) => {
+        let module = match (self.family, self.name.rsplit_once(':')) {
+            (Family::Gym, Some((module, _))) => Some(module),
+            _ => None,
+        };
+        let registered = match module {
+            Some(module) => {
                 python::import_env_module(module)?;
-                format!("gym:{id}")
+                format!("gym:{}", &self.name[module.len() + 1..])
             }
-            _ => self.env_id(),
+            None => self.env_id(),
         };
         let known = python::task_ids(self.family)?;
         if known.contains(&registered) {
             return Ok(());
         }
-        Err(GymError::UnknownTask { id: self.env_id(), near: near_matches(&registered, &known) })
+        // Suggested as they would be used: with the module that registers them imported.
+        let near = near_matches(&registered, &known)
+            .into_iter()
+            .map(|id| match module {
+                Some(module) => id.replacen("gym:", &format!("gym:{module}:"), 1),
+                None => id,
+            })
+            .collect();
+        Err(GymError::UnknownTask { id: self.env_id(), near })
     }
 }
 

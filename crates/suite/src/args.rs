@@ -35,6 +35,15 @@ impl Algo {
     }
 }
 
+/// The most env steps a run's budget or evaluation interval may be: far above any published
+/// protocol (DMControl's longest runs are 10M), so a typo's extra digits are refused, not run.
+pub const MAX_ENV_STEPS: u64 = 10_000_000_000;
+/// The most evaluation episodes (the papers run 10).
+pub const MAX_EVAL_EPISODES: u64 = 1_000;
+/// The most torch threads (or cells, or CPUs) one process or task may ask for: more than any
+/// machine's cores; 100000 overflowed the stack while libtorch started them.
+pub const MAX_THREADS: u64 = 1_024;
+
 /// Wall time between two checkpoints inside an evaluation interval, by default: what a stop
 /// (a Slurm time limit, a reboot) loses at most, for an algorithm that can checkpoint there.
 pub const CHECKPOINT_EVERY: Duration = Duration::from_secs(15 * 60);

@@ -51,6 +51,14 @@ fn train_holding_lock(args: &TrainArgs) -> Result<f64> {
     let mut algo = algo::build(args, protocol::rng_seed(args.seed, 0), latest.is_some())?;
     let mut sections = algo.sections();
     sections.insert("task_protocol".into(), task_protocol(args, algo.action_repeat())?);
+    let timing = algo.evaluation_timing();
+    let notes = crate::notes::for_run(args, algo.action_repeat() as u64, timing, &algo.config(), &sections);
+    for note in &notes {
+        eprintln!("note: {note}");
+    }
+    if !notes.is_empty() {
+        sections.insert("notes".into(), notes.into());
+    }
     let mut manifest = Manifest::new(args.identity(algo.config()), args.threads, device_name(args.device), sections)?;
     let old = refuse_another_run(args, &manifest, latest.is_some())?;
     let repeat = algo.action_repeat() as u64;
@@ -74,7 +82,7 @@ fn train_holding_lock(args: &TrainArgs) -> Result<f64> {
     let (mut eval_envs, video) = eval_envs(args, algo.action_repeat())?;
     let bar = progress_bar(args, progress.agent_step * repeat);
     let mut last_checkpoint = Instant::now();
-    let (timing, final_step) = (algo.evaluation_timing(), budget * repeat);
+    let final_step = budget * repeat;
     let final_return = loop {
         let env_step = progress.agent_step * repeat;
         // The step on the learning curve that the next evaluation answers.

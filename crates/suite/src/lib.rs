@@ -1,13 +1,15 @@
 //! Everything between a task and a results directory, layered from the bottom up: the run
 //! schema ([`run`]), the evaluation protocol ([`protocol`]), what a run is ([`args`]), the
 //! algorithms behind one trait ([`algo`]), the one training loop over them ([`driver`]),
-//! grids of runs ([`grid`]), the threads a run gets ([`threads`]), and
+//! grids of runs ([`grid`]), the threads a run gets ([`threads`]), what a run's settings will
+//! do that its user may not expect ([`notes`]), and
 //! what reads finished runs ([`report`], [`perf`]). docs/architecture.md draws the whole.
 
 pub mod algo;
 pub mod args;
 pub mod driver;
 pub mod grid;
+pub mod notes;
 pub mod perf;
 pub mod protocol;
 pub mod report;
@@ -63,10 +65,18 @@ pub enum SuiteError {
     FalselyDone { dir: PathBuf, last: Option<u64>, budget: u64 },
     #[error("{} is being run by another process", dir.display())]
     Busy { dir: PathBuf },
-    #[error("{} is a file: a run's --out must be a directory (new or a run's own)", path.display())]
-    NotADirectory { path: PathBuf },
+    #[error("{} is a file: {what} must be a directory (new or its own)", path.display())]
+    NotADirectory { path: PathBuf, what: &'static str },
     #[error("non-finite {what}")]
     NonFinite { what: String },
+    #[error(
+        "{task}: TD-MPC learns from sequences of horizon + 1 = {} consecutive states of one episode, and no episode \
+         collected so far has one (the last was {length} agent steps; a time-limited episode needs more than {horizon}, \
+         a terminated one {horizon}): it would never update. Use a shorter horizon (--set horizon=N, or a suite's \
+         [algo.tdmpc] horizon), a smaller action repeat, or longer episodes",
+        horizon + 1
+    )]
+    EpisodesTooShort { task: String, length: usize, horizon: usize },
     #[error("unknown algorithm {name:?}: use {known}")]
     UnknownAlgo { name: String, known: String },
     #[error("{key}={value:?}: expected {expected}")]

@@ -41,6 +41,8 @@ pub struct Runs {
     pub left_out: Vec<(PathBuf, &'static str)>,
     /// Per (task, algorithm): the protocol its runs' manifests record (the first seed's).
     pub protocols: BTreeMap<(String, String), published::Protocol>,
+    /// Each run's budget in env steps, where its manifest records one.
+    pub budgets: BTreeMap<RunKey, u64>,
 }
 
 /// Why a run whose eval.csv holds no evaluation is left out.
@@ -78,6 +80,9 @@ pub fn collect(dir: &Path) -> Result<Runs> {
             }
             if let Some(protocol) = &recorded {
                 runs.protocols.entry((key.task.clone(), key.algo.clone())).or_insert_with(|| protocol.clone());
+            }
+            if let Some(manifest) = &manifest {
+                runs.budgets.insert(key.clone(), manifest.identity.env_steps);
             }
             if let Some(other) = seen.insert(key.clone(), path.clone()) {
                 let run = format!("{} / {} / {} seed {}", key.suite, key.task, key.algo, key.seed);
@@ -221,11 +226,16 @@ pub struct Written {
     pub files: Vec<String>,
     /// eval.csv files left out, with the reason ([`Runs::left_out`]).
     pub left_out: Vec<(PathBuf, &'static str)>,
+    /// What the reader of the report should know (also in summary.md).
+    pub notes: Vec<String>,
 }
 
 /// `tdmpc-bench report`: aggregate.csv, aggregate_tasks.csv, summary.md and the figures.
 pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Written> {
-    let Runs { scores: runs, left_out, protocols } = collect(runs_dir)?;
+    if opts.out.exists() && !opts.out.is_dir() {
+        return Err(SuiteError::NotADirectory { path: opts.out.clone(), what: "the report's --out" });
+    }
+    let Runs { scores: runs, left_out, protocols, budgets } = collect(runs_dir)?;
     let evaluated: std::collections::BTreeSet<u64> = runs.values().flatten().map(|s| s.env_step).collect();
     if let Some(step) = opts.at_steps.iter().find(|s| !evaluated.contains(s)) {
         return Err(SuiteError::NoSuchStep {
@@ -241,10 +251,19 @@ pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Written> {
             })
         })
         .collect();
+    let mut notes = budget_notes(&budgets);
     let curves = match &opts.reference {
         Some(reference) => published::curves(reference, &runs.keys().cloned().collect::<Vec<_>>())?,
         None => Vec::new(),
     };
+    if opts.reference.is_some() && curves.is_empty() {
+        // Only the shipped curves get here: a directory of the user's that matches nothing is refused.
+        notes.push(
+            "--reference published: no published curve of a task and algorithm of these runs, so none is drawn \
+             (results/published/index.csv lists the shipped ones)"
+                .into(),
+        );
+    }
     let files = Python::attach(|py| {
         let module = gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?;
         let published = pyo3::types::PyDict::new(py);
@@ -274,11 +293,36 @@ pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Written> {
         }
         let out = opts.out.to_string_lossy().to_string();
         module
-            .call_method1("build", (records, out, opts.reps, opts.seed, opts.at_steps.clone(), published))
+            .call_method1(
+                "build",
+                (records, out, opts.reps, opts.seed, opts.at_steps.clone(), published, notes.clone()),
+            )
             .and_then(|written| written.extract())
             .map_err(py_err(py, "building the report"))
     })?;
-    Ok(Written { files, left_out })
+    Ok(Written { files, left_out, notes })
+}
+
+/// One note per task and algorithm whose seeds ran different budgets: past the shortest, the
+/// curve's later points have fewer seeds than its first.
+fn budget_notes(budgets: &BTreeMap<RunKey, u64>) -> Vec<String> {
+    // (suite, task, algo) -> (seed, budget) of each run
+    let mut per_cell: BTreeMap<[&str; 3], Vec<(u64, u64)>> = BTreeMap::new();
+    for (key, &budget) in budgets {
+        per_cell.entry([&key.suite, &key.task, &key.algo]).or_default().push((key.seed, budget));
+    }
+    per_cell
+        .into_iter()
+        .filter(|(_, seeds)| seeds.iter().any(|&(_, b)| b != seeds[0].1))
+        .map(|([suite, task, algo], seeds)| {
+            let each: Vec<String> = seeds.iter().map(|(seed, budget)| format!("seed {seed}: {budget}")).collect();
+            format!(
+                "{suite} / {task} / {algo}: its seeds ran different budgets ({} env steps); the points past the \
+                 shortest have fewer seeds",
+                each.join(", ")
+            )
+        })
+        .collect()
 }
 
 /// For each of our algorithms drawn beside `curve` on its task, summary.md's word on its runs'
@@ -317,6 +361,9 @@ pub struct Verdict {
     pub spread: f64,
     pub new: Option<f64>,
     pub ok: bool,
+    /// Where the new runs of the cell exist but none reached the baseline's last step: the
+    /// last step they did reach, and the baseline's.
+    pub ended_early: Option<(u64, u64)>,
 }
 
 /// Final score and area under the curve (the mean score over the evaluation steps, by the
@@ -358,11 +405,11 @@ pub fn check(runs_dir: &Path, baseline_dir: &Path, tolerance: f64) -> Result<Vec
     for ((task, algo), seeds) in groups {
         let last = seeds.iter().filter_map(|s| s.last().map(|s| s.env_step)).max().unwrap_or(0);
         let base: Vec<(f64, f64)> = seeds.iter().filter_map(|s| final_and_auc(s, last)).collect();
-        let fresh: Vec<(f64, f64)> = new
-            .iter()
-            .filter(|(key, _)| key.task == task && key.algo == algo)
-            .filter_map(|(_, s)| final_and_auc(s, last))
-            .collect();
+        let runs: Vec<&Vec<Score>> =
+            new.iter().filter(|(key, _)| key.task == task && key.algo == algo).map(|(_, s)| s).collect();
+        let fresh: Vec<(f64, f64)> = runs.iter().filter_map(|s| final_and_auc(s, last)).collect();
+        let reached = runs.iter().filter_map(|s| s.last().map(|s| s.env_step)).max();
+        let ended_early = reached.filter(|&r| fresh.is_empty() && r < last).map(|r| (r, last));
         for (metric, pick) in [("final", 0usize), ("auc", 1)] {
             let value = |pair: &(f64, f64)| if pick == 0 { pair.0 } else { pair.1 };
             let (mean, std) = mean_std(&base.iter().map(value).collect::<Vec<_>>());
@@ -377,6 +424,7 @@ pub fn check(runs_dir: &Path, baseline_dir: &Path, tolerance: f64) -> Result<Vec
                 spread,
                 new: now,
                 ok,
+                ended_early,
             });
         }
     }
@@ -394,10 +442,13 @@ pub fn verdict_table(verdicts: &[Verdict]) -> String {
             Some(n) => (format!("{n:.1}"), format!("{:+.1}", n - v.baseline)),
             None => ("-".into(), "-".into()),
         };
-        let verdict = match (v.ok, v.new) {
-            (true, _) => "ok",
-            (false, None) => "MISSING",
-            (false, Some(_)) => "REGRESSION",
+        let verdict = match (v.ok, v.new, v.ended_early) {
+            (true, ..) => "ok".to_string(),
+            (false, None, Some((reached, last))) => {
+                format!("MISSING (the new runs end at env step {reached}, before the baseline's last, {last})")
+            }
+            (false, None, None) => "MISSING".to_string(),
+            (false, Some(_), _) => "REGRESSION".to_string(),
         };
         text += &format!(
             "{:<28} {:<16} {:<6} {:>18} {new:>10} {delta:>10}  {verdict}\n",

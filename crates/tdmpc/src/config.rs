@@ -71,14 +71,20 @@ impl Precision {
         }
     }
 
-    /// The kind products run in on `device`.
-    pub fn resolve(self, device: tch::Device) -> tch::Kind {
-        let fast_bf16 = match device {
+    /// Whether `device` has fast bf16 products: AMX or AVX512-BF16 on a CPU (elsewhere they
+    /// are emulated, slower than fp32), any CUDA device.
+    pub fn fast_bf16(device: tch::Device) -> bool {
+        match device {
             tch::Device::Cpu => std::fs::read_to_string("/proc/cpuinfo")
                 .map(|info| info.contains(" amx_bf16") || info.contains(" avx512_bf16"))
                 .unwrap_or(false),
             _ => true,
-        };
+        }
+    }
+
+    /// The kind products run in on `device`.
+    pub fn resolve(self, device: tch::Device) -> tch::Kind {
+        let fast_bf16 = Self::fast_bf16(device);
         match self {
             Precision::Fp32 => tch::Kind::Float,
             Precision::Bf16 => tch::Kind::BFloat16,
@@ -200,24 +206,71 @@ impl Config {
         Ok(self)
     }
 
-    /// Reject combinations the algorithm cannot run with.
+    /// Reject values outside each key's range and combinations the algorithm cannot run with.
+    /// The upper bounds are far above any published setting; they stop a typo (an extra zero
+    /// or three) from asking for terabytes or years before anything is built.
     pub fn validate(&self) -> Result<(), TdmpcError> {
-        let fail = |why: String| Err(TdmpcError::Config(why));
-        if self.horizon == 0 || self.iterations == 0 || self.action_repeat == 0 || self.update_freq == 0 {
-            return fail("horizon, iterations, action_repeat and update_freq must be at least 1".into());
+        let counts = [
+            ("action_repeat", self.action_repeat, 1, 1_000),
+            ("iterations", self.iterations, 1, 100),
+            ("num_samples", self.num_samples, 1, 100_000),
+            ("horizon", self.horizon, 1, 100),
+            ("batch_size", self.batch_size, 1, 100_000),
+            ("seed_steps", self.seed_steps, 0, 1_000_000_000),
+            ("update_freq", self.update_freq, 1, 1_000_000),
+            ("std_schedule duration", self.std_schedule.duration, 0, 1_000_000_000),
+            ("horizon_schedule duration", self.horizon_schedule.duration, 0, 1_000_000_000),
+        ];
+        for (key, value, low, high) in counts {
+            if !(low..=high).contains(&value) {
+                return Err(TdmpcError::Config(format!("{key}={value}: expected a whole number in {low}..={high}")));
+            }
+        }
+        let widths = [
+            ("enc_dim", self.enc_dim, 16_384),
+            ("mlp_dim", self.mlp_dim, 16_384),
+            ("latent_dim", self.latent_dim, 4_096),
+            ("num_channels", self.num_channels, 1_024),
+        ];
+        for (key, value, high) in widths {
+            if !(1..=high).contains(&value) {
+                return Err(TdmpcError::Config(format!("{key}={value}: expected a whole number in 1..={high}")));
+            }
+        }
+        // (key, value, low, high, whether low itself is allowed)
+        let numbers = [
+            ("discount", self.discount, 0.0, 1.0, true),
+            ("mixture_coef", self.mixture_coef, 0.0, 1.0, true),
+            ("min_std", self.min_std, 0.0, 10.0, false),
+            ("temperature", self.temperature, 0.0, 1e6, false),
+            ("momentum", self.momentum, 0.0, 1.0, true),
+            ("lr", self.lr, 0.0, 1.0, false),
+            ("consistency_coef", self.consistency_coef, 0.0, 1e6, true),
+            ("reward_coef", self.reward_coef, 0.0, 1e6, true),
+            ("value_coef", self.value_coef, 0.0, 1e6, true),
+            ("rho", self.rho, 0.0, 1.0, false),
+            ("grad_clip_norm", self.grad_clip_norm, 0.0, 1e12, false),
+            ("std_schedule start", self.std_schedule.start, 0.0, 10.0, false),
+            ("std_schedule end", self.std_schedule.end, 0.0, 10.0, false),
+            ("horizon_schedule start", self.horizon_schedule.start, 0.0, 100.0, true),
+            ("horizon_schedule end", self.horizon_schedule.end, 0.0, 100.0, true),
+            ("per_alpha", self.per_alpha, 0.0, 10.0, true),
+            ("per_beta", self.per_beta, 0.0, 1.0, true),
+            ("tau", self.tau, 0.0, 1.0, true),
+        ];
+        for (key, value, low, high, closed) in numbers {
+            let above_low = if closed { value >= low } else { value > low };
+            if !(above_low && value <= high) {
+                let open = if closed { '[' } else { '(' };
+                return Err(TdmpcError::Config(format!("{key}={value}: expected a number in {open}{low}, {high}]")));
+            }
         }
         if self.num_elites == 0 || self.num_elites > self.num_samples + self.num_pi_trajs() {
-            return fail(format!(
+            return Err(TdmpcError::Config(format!(
                 "num_elites ({}) must be in 1..={} (num_samples + policy trajectories)",
                 self.num_elites,
                 self.num_samples + self.num_pi_trajs()
-            ));
-        }
-        if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.momentum) {
-            return fail("tau and momentum must lie in [0, 1]".into());
-        }
-        if self.batch_size == 0 || self.lr <= 0.0 || self.min_std <= 0.0 {
-            return fail("batch_size, lr and min_std must be positive".into());
+            )));
         }
         Ok(())
     }

@@ -206,7 +206,15 @@ impl Algorithm for Tdmpc {
                     let (episode, ret) = self.collect_episode(progress)?;
                     self.replay.push(&episode);
                     let planned = self.episode_start >= self.cfg.seed_steps as u64;
-                    let updates = if planned && self.replay.can_sample() {
+                    if planned && !self.replay.can_sample() {
+                        // Learning would never start: a run that reports success without an update.
+                        return Err(SuiteError::EpisodesTooShort {
+                            task: run.key().task.clone(),
+                            length: episode.len(),
+                            horizon: self.cfg.horizon,
+                        });
+                    }
+                    let updates = if planned {
                         // The first planned episode is followed by as many updates as there
                         // were steps before it (seed_steps, where episodes end on it), each
                         // later one by one per agent step.

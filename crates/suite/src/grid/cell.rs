@@ -22,6 +22,8 @@ pub enum CellState {
         final_return: Option<f64>,
         final_success: Option<f64>,
     },
+    /// Results of another config than the suite's now: neither done nor to be resumed.
+    Stale,
 }
 
 impl CellState {
@@ -43,8 +45,15 @@ impl CellState {
         }
     }
 
+    /// [`CellState::of`], or stale where the cell's results were written by another config
+    /// than the suite's (which `grid` runs again only with --force). Needs the interpreter.
+    pub fn in_suite(cell: &Cell, suite: &Suite) -> Result<Self> {
+        Ok(if is_stale(cell, suite)? { CellState::Stale } else { CellState::of(cell) })
+    }
+
     pub fn name(&self) -> &'static str {
         match self {
+            CellState::Stale => "stale",
             CellState::Pending => "pending",
             CellState::Partial { .. } => "partial",
             CellState::Failed { .. } => "failed",
@@ -64,6 +73,9 @@ pub fn run_cell(suite: &Suite, index: usize, threads: usize) -> Result<f64> {
     let cells = suite.cells();
     let cell =
         cells.get(index).ok_or_else(|| SuiteError::NoCell { suite: suite.path.clone(), index, count: cells.len() })?;
+    // What grid refuses before any cell starts, a cell run alone (by Slurm, by hand) refuses
+    // before it makes its directory.
+    suite.validate_cell(cell)?;
     let supervisor = std::env::var("TDMPC_BENCH_SUPERVISOR").ok().and_then(|p| p.parse::<i32>().ok());
     if let Some(supervisor) = supervisor {
         // SAFETY: prctl and getppid only read or set this process's own attributes.
@@ -96,13 +108,19 @@ pub fn run_cell(suite: &Suite, index: usize, threads: usize) -> Result<f64> {
 pub fn stale_cells(suite: &Suite) -> Result<Vec<Cell>> {
     let mut stale = Vec::new();
     for cell in suite.cells() {
-        if let Some(manifest) = Manifest::read(&cell.dir)?
-            && crate::algo::with_keys_added_later(manifest.identity).hash() != cell.config_hash(suite)?
-        {
+        if is_stale(&cell, suite)? {
             stale.push(cell);
         }
     }
     Ok(stale)
+}
+
+/// Whether `cell`'s run directory holds a run of another config than the suite's.
+fn is_stale(cell: &Cell, suite: &Suite) -> Result<bool> {
+    Ok(match Manifest::read(&cell.dir)? {
+        Some(manifest) => crate::algo::with_keys_added_later(manifest.identity).hash() != cell.config_hash(suite)?,
+        None => false,
+    })
 }
 
 /// Refuse the `stale` cells before anything runs, or with `force` delete them, to be run

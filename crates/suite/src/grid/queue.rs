@@ -92,10 +92,10 @@ impl Queue {
     }
 
     /// One line per cell, in queue order: its suite, label, state and how far it got.
-    pub fn status(&self) -> String {
+    pub fn status(&self) -> Result<String> {
         let mut lines = vec![format!("{:<4} {:<16} {:<48} {:<8} {}", "#", "suite", "cell", "state", "env steps")];
         for (i, (suite, cell)) in self.cells.iter().enumerate() {
-            let state = CellState::of(cell);
+            let state = CellState::in_suite(cell, suite)?;
             let steps = crate::run::latest_env_step(&cell.dir).unwrap_or(0);
             lines.push(format!(
                 "{i:<4} {:<16} {:<48} {:<8} {steps}/{}",
@@ -105,7 +105,7 @@ impl Queue {
                 suite.env_steps
             ));
         }
-        lines.join("\n")
+        Ok(lines.join("\n"))
     }
 }
 

@@ -1,4 +1,5 @@
-//! `tdmpc-bench status`: one line per cell, read from its run directory, with the Slurm
+//! `tdmpc-bench status`: one line per cell, read from its run directory (stale where another
+//! config than the suite's wrote it), with the Slurm
 //! state of its array task where the suite was submitted, and the log tail of each task
 //! that failed.
 
@@ -28,8 +29,12 @@ pub fn status(suite: &Suite) -> Result<String> {
     );
     let mut failed_tasks = Vec::new();
     for cell in &cells {
-        let state = CellState::of(cell);
+        let state = CellState::in_suite(cell, suite)?;
         let (steps, last) = match &state {
+            CellState::Stale => (
+                run::latest_env_step(&cell.dir).unwrap_or(0),
+                "its config changed since it ran: grid --force discards its results and runs it again".to_string(),
+            ),
             CellState::Done { final_return, final_success } => {
                 let score = match (final_success, final_return) {
                     (Some(s), Some(r)) => format!("final success {s:.2} (return {r:.1})"),

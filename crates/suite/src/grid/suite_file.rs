@@ -10,7 +10,10 @@ use serde::Deserialize;
 use toml::Spanned;
 
 use crate::algo;
-use crate::args::{Algo, CHECKPOINT_EVERY, TrainArgs, check_suite_name, checkpoint_every, device_from_name};
+use crate::args::{
+    Algo, CHECKPOINT_EVERY, MAX_ENV_STEPS, MAX_EVAL_EPISODES, TrainArgs, check_suite_name, checkpoint_every,
+    device_from_name,
+};
 use crate::protocol::{EVAL_EPISODES, EVAL_EVERY_ENV_STEPS};
 use crate::{Result, SuiteError};
 
@@ -23,9 +26,9 @@ struct SuiteFile {
     tasks: Vec<Spanned<String>>,
     algos: Vec<Spanned<String>>,
     seeds: Vec<Spanned<u64>>,
-    env_steps: u64,
-    eval_every: Option<u64>,
-    eval_episodes: Option<usize>,
+    env_steps: Spanned<u64>,
+    eval_every: Option<Spanned<u64>>,
+    eval_episodes: Option<Spanned<u64>>,
     /// Where the cells' run directories go, relative to the working directory
     /// (default runs/<name>).
     out: Option<String>,
@@ -139,11 +142,19 @@ impl Suite {
                 return Err(bad(at_[i].clone(), format!("the {what} {} is listed twice: list each once", named[i])));
             }
         }
-        let (eval_every, eval_episodes) =
-            (file.eval_every.unwrap_or(EVAL_EVERY_ENV_STEPS), file.eval_episodes.unwrap_or(EVAL_EPISODES));
-        if file.env_steps == 0 || eval_every == 0 || eval_episodes == 0 {
-            return Err(whole("env_steps, eval_every and eval_episodes must be at least 1".into()));
+        for (key, value, max) in [
+            ("env_steps", Some(&file.env_steps), MAX_ENV_STEPS),
+            ("eval_every", file.eval_every.as_ref(), MAX_ENV_STEPS),
+            ("eval_episodes", file.eval_episodes.as_ref(), MAX_EVAL_EPISODES),
+        ] {
+            if let Some(value) = value.filter(|v| !(1..=max).contains(v.get_ref())) {
+                let message = format!("{key} = {}: expected a whole number in 1..={max}", value.get_ref());
+                return Err(bad(value.span(), message));
+            }
         }
+        let env_steps = *file.env_steps.get_ref();
+        let eval_every = file.eval_every.map_or(EVAL_EVERY_ENV_STEPS, |v| *v.get_ref());
+        let eval_episodes = file.eval_episodes.map_or(EVAL_EPISODES, |v| *v.get_ref() as usize);
 
         let pairs = |table: &Overrides| -> Vec<Override> {
             table
@@ -203,7 +214,7 @@ impl Suite {
             tasks,
             algos,
             seeds,
-            env_steps: file.env_steps,
+            env_steps,
             eval_every,
             eval_episodes,
             out,
@@ -236,20 +247,42 @@ impl Suite {
     /// override is a valid key and value for its algorithm. Run before any cell starts.
     pub fn validate(&self) -> Result<()> {
         for task in &self.tasks {
-            task.validate()
-                .map_err(|e| SuiteError::Suite { at: self.path.display().to_string(), message: e.to_string() })?;
+            self.validate_task(task)?;
         }
         for cell in self.cells().iter().filter(|c| c.seed == self.seeds[0]) {
-            let args = cell.train_args(self, 1);
-            algo::config(&args).map_err(|e| {
-                let places: Vec<&str> = cell.overrides.iter().map(|o| o.at.as_str()).collect();
-                SuiteError::Suite {
-                    at: if places.is_empty() { self.path.display().to_string() } else { places.join(", ") },
-                    message: format!("{} overrides for {}: {e}", cell.algo.name(), cell.task),
-                }
-            })?;
+            self.validate_overrides(cell)?;
         }
         Ok(())
+    }
+
+    /// [`Suite::validate`] for one cell: what `cell` checks before it makes its directory.
+    pub fn validate_cell(&self, cell: &Cell) -> Result<()> {
+        self.validate_task(&cell.task)?;
+        self.validate_overrides(cell)
+    }
+
+    fn validate_task(&self, task: &TaskId) -> Result<()> {
+        task.validate().map_err(|e| SuiteError::Suite { at: self.path.display().to_string(), message: e.to_string() })
+    }
+
+    /// The cell's overrides as a whole; where they are refused, the error is shown at the line
+    /// of the first override that is refused on its own, else (keys checked against each
+    /// other) at every line they came from.
+    fn validate_overrides(&self, cell: &Cell) -> Result<()> {
+        let mut args = cell.train_args(self, 1);
+        let Err(whole) = algo::config(&args) else { return Ok(()) };
+        let config_keys: Vec<&Override> = cell.overrides.iter().filter(|o| o.key != DEVICE).collect();
+        let all = std::mem::take(&mut args.overrides);
+        let alone = config_keys.iter().zip(&all).find_map(|(o, pair)| {
+            args.overrides = vec![pair.clone()];
+            algo::config(&args).err().map(|e| (vec![*o], e))
+        });
+        let (blamed, error) = alone.unwrap_or((config_keys, whole));
+        let places: Vec<&str> = blamed.iter().map(|o| o.at.as_str()).collect();
+        Err(SuiteError::Suite {
+            at: if places.is_empty() { self.path.display().to_string() } else { places.join(", ") },
+            message: format!("{} overrides for {}: {error}", cell.algo.name(), cell.task),
+        })
     }
 }
 

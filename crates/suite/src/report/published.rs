@@ -128,7 +128,9 @@ pub fn curves(reference: &Reference, runs: &[RunKey]) -> Result<Vec<Curve>> {
     }
     let index = dir.join("index.csv");
     let curves = if index.exists() { from_index(&dir, &index, runs)? } else { by_task_name(&dir, runs)? };
-    if curves.is_empty() {
+    // A directory of the user's that matches nothing is a mistake; the shipped curves that
+    // match none of these runs are not (the report says so).
+    if curves.is_empty() && matches!(reference, Reference::Dir(_)) {
         let example = runs.first().map_or("dmc:cartpole-swingup", |k| k.task.as_str());
         return Err(SuiteError::Published {
             path: dir,

@@ -26,7 +26,7 @@ impl Lock {
     /// Take the lock of `dir` (creating it), or fail at once if another process holds it.
     pub fn acquire(dir: &Path) -> Result<Lock> {
         if dir.exists() && !dir.is_dir() {
-            return Err(SuiteError::NotADirectory { path: dir.into() });
+            return Err(SuiteError::NotADirectory { path: dir.into(), what: "a run's --out" });
         }
         let made_dirs: Vec<PathBuf> =
             dir.ancestors().take_while(|d| !d.as_os_str().is_empty() && !d.exists()).map(Path::to_path_buf).collect();
