@@ -104,13 +104,14 @@ enum Command {
         /// from images: dmc:cartpole-swingup@pixels (options: README "Task ids").
         #[arg(long)]
         task: String,
-        /// The algorithm: tdmpc or sac.
+        /// The algorithm: tdmpc, sac, or your own agent py:<module>:<Class> (docs/agents.md).
         #[arg(long, default_value = "tdmpc")]
         algo: String,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Budget in env steps (agent steps x action repeat).
-        #[arg(long, default_value_t = 100_000, value_parser = count::<u64>(suite::args::MAX_ENV_STEPS))]
+        /// Budget in env steps (agent steps x action repeat); 0 evaluates the untrained agent only.
+        #[arg(long, default_value_t = 100_000,
+              value_parser = clap::builder::RangedU64ValueParser::<u64>::new().range(0..=suite::args::MAX_ENV_STEPS))]
         env_steps: u64,
         #[arg(long, value_name = "DIR")]
         out: PathBuf,

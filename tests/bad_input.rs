@@ -97,10 +97,6 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         // the stack while libtorch made them, and left a lock file behind).
         (train(&["--threads", "100000"]), "100000 is not in 1..=1024"),
         (
-            ["train", "--task", "gym:Pendulum-v1", "--out", &out, "--env-steps", "0"].map(String::from).to_vec(),
-            "--env-steps",
-        ),
-        (
             ["train", "--task", "gym:Pendulum-v1", "--out", &out, "--env-steps", "100000000000"]
                 .map(String::from)
                 .to_vec(),
@@ -121,7 +117,7 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (train(&["--set", "std_schedule=0.5,0.1"]), "start,end,duration"),
         (train(&["--set", "precision=fp16"]), "fp32, bf16 or auto"),
         (train(&["--set", "noequals"]), "is not KEY=VALUE"),
-        (train(&["--algo", "ppo"]), "unknown algorithm \"ppo\": use tdmpc or sac"),
+        (train(&["--algo", "ppo"]), "unknown algorithm \"ppo\": use tdmpc, sac or py:<module>:<Class>"),
         (train(&["--video", "--video-size", "64"]), "WIDTHxHEIGHT"),
         (train(&["--video", "--video-size", "65x64"]), "even sizes"),
         (train(&["--video", "--video-fps", "0"]), "1 to 240"),

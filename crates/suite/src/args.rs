@@ -10,28 +10,52 @@ use crate::protocol::{EVAL_EPISODES, EVAL_EVERY_ENV_STEPS};
 use crate::run::{Identity, RunKey};
 use crate::{Result, SuiteError};
 
-/// The algorithms a run can train.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+/// The algorithms a run can train: the suite's own, and an agent of the user's in Python.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Algo {
     Tdmpc,
     Sac,
+    /// `py:<module>:<Class>`: the class `Class` of the module `module`, imported from
+    /// PYTHONPATH (docs/agents.md).
+    Py {
+        module: String,
+        class: String,
+    },
 }
 
 impl Algo {
-    pub const ALL: [Algo; 2] = [Algo::Tdmpc, Algo::Sac];
+    /// The built-in algorithms.
+    pub const BUILT_IN: [Algo; 2] = [Algo::Tdmpc, Algo::Sac];
 
-    pub fn name(self) -> &'static str {
+    /// The name runs, rows and suite files use: `tdmpc`, `sac`, `py:<module>:<Class>`.
+    pub fn name(&self) -> String {
         match self {
-            Algo::Tdmpc => "tdmpc",
-            Algo::Sac => "sac",
+            Algo::Tdmpc => "tdmpc".into(),
+            Algo::Sac => "sac".into(),
+            Algo::Py { module, class } => format!("py:{module}:{class}"),
         }
     }
 
+    /// The directory of the algorithm's runs in a suite: its name, ':' as '-' (as task ids).
+    pub fn dir_name(&self) -> String {
+        self.name().replace(':', "-")
+    }
+
     pub fn parse(name: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|a| a.name() == name)
-            .ok_or_else(|| SuiteError::UnknownAlgo { name: name.into(), known: Self::ALL.map(Algo::name).join(" or ") })
+        if let Some(built_in) = Self::BUILT_IN.into_iter().find(|a| a.name() == name) {
+            return Ok(built_in);
+        }
+        let unknown = |why: &str| SuiteError::UnknownAlgo { name: name.into(), why: why.into() };
+        let Some(spec) = name.strip_prefix("py:") else { return Err(unknown("")) };
+        let (module, class) = spec.rsplit_once(':').ok_or_else(|| unknown(": py: agents are py:<module>:<Class>"))?;
+        let identifier = |s: &str| {
+            s.chars().next().is_some_and(|c| c.is_alphabetic() || c == '_')
+                && s.chars().all(|c| c.is_alphanumeric() || c == '_')
+        };
+        if !module.split('.').all(identifier) || !identifier(class) {
+            return Err(unknown(": <module> is a dotted Python module name and <Class> a Python identifier"));
+        }
+        Ok(Algo::Py { module: module.into(), class: class.into() })
     }
 }
 
@@ -107,7 +131,7 @@ impl TrainArgs {
         Identity {
             suite: self.suite.clone(),
             task: self.task.to_string(),
-            algo: self.algo.name().into(),
+            algo: self.algo.name(),
             seed: self.seed,
             env_steps: self.env_steps,
             eval_every: self.eval_every,
@@ -118,12 +142,7 @@ impl TrainArgs {
 
     /// Which run the rows of this run belong to.
     pub fn key(&self) -> RunKey {
-        RunKey {
-            suite: self.suite.clone(),
-            task: self.task.to_string(),
-            algo: self.algo.name().into(),
-            seed: self.seed,
-        }
+        RunKey { suite: self.suite.clone(), task: self.task.to_string(), algo: self.algo.name(), seed: self.seed }
     }
 }
 

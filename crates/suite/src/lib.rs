@@ -77,8 +77,8 @@ pub enum SuiteError {
         horizon + 1
     )]
     EpisodesTooShort { task: String, length: usize, horizon: usize },
-    #[error("unknown algorithm {name:?}: use {known}")]
-    UnknownAlgo { name: String, known: String },
+    #[error("unknown algorithm {name:?}{why}: use tdmpc, sac or py:<module>:<Class> (your own agent: docs/agents.md)")]
+    UnknownAlgo { name: String, why: String },
     #[error("{key}={value:?}: expected {expected}")]
     Setting { key: String, value: String, expected: String },
     #[error("{0}")]

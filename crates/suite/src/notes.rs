@@ -35,11 +35,12 @@ pub fn for_run(
         ));
     }
     let random_key = match args.algo {
-        Algo::Tdmpc => "seed_steps",
-        Algo::Sac => "learning_starts",
+        Algo::Tdmpc => Some("seed_steps"),
+        Algo::Sac => Some("learning_starts"),
+        Algo::Py { .. } => None, // its own business
     };
-    let random = config.get(random_key).and_then(Value::as_str).and_then(|v| v.parse::<u64>().ok());
-    if let Some(random) = random.filter(|&r| r >= budget) {
+    let random = |key| config.get(key).and_then(Value::as_str).and_then(|v| v.parse::<u64>().ok());
+    if let Some((random_key, random)) = random_key.and_then(|k| Some((k, random(k)?))).filter(|&(_, r)| r >= budget) {
         notes.push(format!(
             "{random_key} = {random} agent steps of random actions reach the budget of {budget} agent steps: the agent \
              never learns in this run"

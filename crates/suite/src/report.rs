@@ -125,11 +125,11 @@ fn find_eval_csvs(dir: &Path, files: &mut Vec<PathBuf>) -> Result<()> {
 /// (`tdmpc:old-loop`).
 fn protocol_of(manifest: &Manifest) -> Option<String> {
     let algo = &manifest.identity.algo;
-    if algo == Algo::Tdmpc.name() {
+    if *algo == Algo::Tdmpc.name() {
         // Runs made before TD-MPC trained by the reference's loop name none in their manifest.
         return (!manifest.sections.contains_key(algo::TRAINING_LOOP)).then(|| OLD_LOOP.to_string());
     }
-    if algo != Algo::Sac.name() {
+    if *algo != Algo::Sac.name() {
         return None;
     }
     let named = manifest.identity.config.get("sac_protocol").and_then(|p| p.as_str());

@@ -1,7 +1,8 @@
 //! The algorithms a run can train, each behind one trait that the training driver
 //! (crate::driver) runs: a new algorithm is one file here, one arm in [`config`] and
-//! [`build`], and one name in [`Algo`].
+//! [`build`], and one name in [`Algo`]. A user's Python agent is one of them ([`py_agent`]).
 
+mod py_agent;
 mod sac;
 mod tdmpc;
 
@@ -105,9 +106,10 @@ pub enum Stopped {
 
 /// The resolved hyperparameters of a run, building nothing: checks the overrides.
 pub fn config(args: &TrainArgs) -> Result<Map<String, Value>> {
-    match args.algo {
+    match &args.algo {
         Algo::Tdmpc => tdmpc::config(args),
         Algo::Sac => sac::config(args),
+        Algo::Py { .. } => py_agent::config(args),
     }
 }
 
@@ -128,9 +130,10 @@ pub fn with_keys_added_later(mut identity: Identity) -> Identity {
 /// The algorithm's training state for a new run (a resume then loads a checkpoint into
 /// it, `resuming`), with its random streams seeded by `seed`.
 pub fn build(args: &TrainArgs, seed: i64, resuming: bool) -> Result<Box<dyn Algorithm>> {
-    Ok(match args.algo {
+    Ok(match &args.algo {
         Algo::Tdmpc => Box::new(tdmpc::Tdmpc::new(args, seed, resuming)?),
         Algo::Sac => Box::new(sac::Sac::new(args, seed)?),
+        Algo::Py { .. } => Box::new(py_agent::PyAgent::new(args)?),
     })
 }
 

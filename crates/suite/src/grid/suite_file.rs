@@ -176,7 +176,8 @@ impl Suite {
         let mut overrides = BTreeMap::new();
         for task in &tasks {
             for algo in &algos {
-                overrides.insert((task.to_string(), *algo), algo_overrides.get(algo).cloned().unwrap_or_default());
+                overrides
+                    .insert((task.to_string(), algo.clone()), algo_overrides.get(algo).cloned().unwrap_or_default());
             }
         }
         for (task_name, per_algo) in &file.task {
@@ -228,14 +229,15 @@ impl Suite {
     pub fn cells(&self) -> Vec<Cell> {
         let mut cells = Vec::new();
         for task in &self.tasks {
-            for &algo in &self.algos {
+            for algo in &self.algos {
                 for &seed in &self.seeds {
                     let dir = self
                         .out
                         .join(task.to_string().replace(':', "-"))
-                        .join(algo.name())
+                        .join(algo.dir_name())
                         .join(format!("seed_{seed}"));
-                    let overrides = self.overrides.get(&(task.to_string(), algo)).cloned().unwrap_or_default();
+                    let overrides = self.overrides.get(&(task.to_string(), algo.clone())).cloned().unwrap_or_default();
+                    let algo = algo.clone();
                     cells.push(Cell { index: cells.len(), task: task.clone(), algo, seed, dir, overrides });
                 }
             }
@@ -289,7 +291,8 @@ impl Suite {
 impl Cell {
     /// The `train` arguments of this cell.
     pub fn train_args(&self, suite: &Suite, threads: usize) -> TrainArgs {
-        let mut args = TrainArgs::new(self.algo, self.task.clone(), self.seed, suite.env_steps, self.dir.clone());
+        let mut args =
+            TrainArgs::new(self.algo.clone(), self.task.clone(), self.seed, suite.env_steps, self.dir.clone());
         args.suite = suite.name.clone();
         args.eval_every = suite.eval_every;
         args.eval_episodes = suite.eval_episodes;
@@ -360,7 +363,7 @@ horizon = 2
         let cells = suite.cells();
         assert_eq!(cells.len(), 8);
         let first = &cells[0];
-        assert_eq!((first.task.to_string().as_str(), first.algo, first.seed), ("gym:Pendulum-v1", Algo::Tdmpc, 1));
+        assert_eq!((first.task.to_string().as_str(), &first.algo, first.seed), ("gym:Pendulum-v1", &Algo::Tdmpc, 1));
         assert_eq!(first.dir, PathBuf::from("runs/t/gym-Pendulum-v1/tdmpc/seed_1"));
         let args = first.train_args(&suite, 1);
         let keys: Vec<(&str, &str)> = args.overrides.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
@@ -376,7 +379,7 @@ horizon = 2
             Suite::load(&write("unknown-key", &GOOD.replace("env_steps", "env_stepz"))).unwrap_err().to_string();
         assert!(unknown.contains("line 6") && unknown.contains("env_stepz"), "{unknown}");
         let algo = Suite::load(&write("bad-algo", &GOOD.replace(r#""sac"]"#, r#""sacc"]"#))).unwrap_err().to_string();
-        assert!(algo.contains(":4:") && algo.contains("sacc") && algo.contains("tdmpc or sac"), "{algo}");
+        assert!(algo.contains(":4:") && algo.contains("sacc") && algo.contains("tdmpc, sac or py:"), "{algo}");
         let task =
             Suite::load(&write("bad-task", &GOOD.replace("dmc:cartpole", "dmx:cartpole"))).unwrap_err().to_string();
         assert!(task.contains(":3:") && task.contains("dmx"), "{task}");

@@ -72,6 +72,11 @@ pub struct TrainRow {
     pub pi_loss: Option<f64>,
     #[serde(serialize_with = "maybe_shortest")]
     pub grad_norm: Option<f64>,
+    /// A Python agent's own numbers: the mean of each key that its `observe` returned over the
+    /// episode, as a JSON object (docs/agents.md); empty for the built-in algorithms and in
+    /// rows written before the column.
+    #[serde(default)]
+    pub metrics: Option<String>,
     #[serde(serialize_with = "millis")]
     pub wall_s: f64,
 }
@@ -107,6 +112,7 @@ impl TrainRow {
             value_loss: None,
             pi_loss: None,
             grad_norm: None,
+            metrics: None,
             wall_s: 0.0,
         }
     }
@@ -168,7 +174,7 @@ impl Row for EvalRow {
 
 impl Row for TrainRow {
     const HEADER: &'static str = "schema,suite,task,algo,seed,episode,env_step,agent_step,return,length,updates,\
-consistency_loss,reward_loss,value_loss,pi_loss,grad_norm,wall_s";
+consistency_loss,reward_loss,value_loss,pi_loss,grad_norm,metrics,wall_s";
 }
 
 /// Every row of a CSV file, by column name; a malformed row is an error naming the file and

@@ -1,0 +1,222 @@
+//! A user's own agent in Python, `--algo py:<module>:<Class>` (docs/agents.md): it learns on
+//! the suite's loop and rows, resumes exactly after a kill, joins a grid and its report beside
+//! TD-MPC, and each way of breaking the protocol fails with what was wrong.
+
+#![allow(clippy::unwrap_used)] // test helpers: a failure here is a test failure
+
+mod common;
+
+use common::{tempdir, text};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+const LEARNER: &str = "py:random_search:RandomSearch";
+/// A point pushed towards 0 along a line, 50 steps (tests/fixtures/myenvs.py).
+const TASK: &str = "gym:myenvs:MyLine-v0";
+
+/// The binary with the example agents, the fixture agents and the fixture envs importable.
+fn bench() -> Command {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let path = std::env::join_paths([root.join("examples/agents"), root.join("tests/fixtures")]).unwrap();
+    let mut command = Command::new(env!("CARGO_BIN_EXE_tdmpc-bench"));
+    command.env("PYTHONPATH", path);
+    command
+}
+
+/// `train` of `algo` on MyLine into `out`: (env steps, eval every), 5 evaluation episodes.
+fn train(algo: &str, out: &Path, (env_steps, every): (u64, u64), extra: &[&str]) -> Command {
+    let mut command = bench();
+    command.args(["train", "--algo", algo, "--task", TASK, "--threads", "1", "--eval-episodes", "5"]);
+    command.args(["--env-steps", &env_steps.to_string(), "--eval-every", &every.to_string(), "--out"]);
+    command.arg(out).args(extra);
+    command
+}
+
+fn column(path: &Path, name: &str) -> Vec<String> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut reader = csv::Reader::from_reader(text.as_bytes());
+    let at = reader.headers().unwrap().iter().position(|h| h == name).unwrap();
+    reader.records().map(|r| r.unwrap()[at].to_string()).collect()
+}
+
+/// The mean return of each evaluation, by nominal step.
+fn curve(run: &Path) -> Vec<(u64, f64)> {
+    let path = run.join("eval.csv");
+    let (steps, returns) = (column(&path, "nominal_step"), column(&path, "return"));
+    let mut curve: Vec<(u64, f64, u32)> = Vec::new();
+    for (step, ret) in steps.iter().zip(&returns) {
+        let (step, ret): (u64, f64) = (step.parse().unwrap(), ret.parse().unwrap());
+        match curve.last_mut() {
+            Some(last) if last.0 == step => (last.1, last.2) = (last.1 + ret, last.2 + 1),
+            _ => curve.push((step, ret, 1)),
+        }
+    }
+    curve.into_iter().map(|(step, sum, n)| (step, sum / f64::from(n))).collect()
+}
+
+/// Rows without the wall-clock column, which no two runs share.
+fn rows_without_wall(path: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(path).unwrap();
+    text.lines().map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
+}
+
+#[test]
+fn a_python_agent_learns_on_the_suites_loop_and_rows() {
+    let dir = tempdir("agents", "learns");
+    let out = dir.join("run");
+    let run = train(LEARNER, &out, (3000, 1000), &["--set", "sigma=0.5"]).output().unwrap();
+    assert!(run.status.success(), "{}", text(&run));
+    let curve = curve(&out);
+    assert_eq!(curve.iter().map(|(s, _)| *s).collect::<Vec<_>>(), [0, 1000, 2000, 3000]);
+    let (first, last) = (curve[0].1, curve[3].1);
+    assert!(last > first + 5.0, "random search improves the line policy: {curve:?}");
+    // The agent's dict, averaged per episode, in train.csv; its record in the manifest.
+    let metrics = column(&out.join("train.csv"), "metrics");
+    assert!(metrics.iter().all(|m| m.contains("\"best_return\":")), "{metrics:?}");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["algo"], LEARNER);
+    assert_eq!(manifest["config"]["sigma"], 0.5, "a TOML-typed value: {}", manifest["config"]);
+    assert_eq!(manifest["agent"]["agent"], LEARNER);
+    assert_eq!(manifest["agent"]["module_sha256"].as_str().unwrap().len(), 64);
+    assert!(manifest["agent"]["packages"]["numpy"].is_string(), "{}", manifest["agent"]);
+}
+
+#[test]
+fn a_killed_python_agent_resumes_to_the_rows_of_an_uninterrupted_run() {
+    let dir = tempdir("agents", "resume");
+    let (whole, killed) = (dir.join("whole"), dir.join("killed"));
+    let budget = (3000, 1000);
+    // A checkpoint after every episode, so that the kill lands between two of them.
+    let every_episode = ["--checkpoint-minutes", "0"];
+    assert!(train(LEARNER, &whole, budget, &every_episode).output().unwrap().status.success());
+    let mut command = train(LEARNER, &killed, budget, &every_episode);
+    let mut child = command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let train_csv = killed.join("train.csv");
+    while column_count(&train_csv) < 25 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        assert!(child.try_wait().unwrap().is_none(), "killed before it finished");
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let resumed = train(LEARNER, &killed, budget, &every_episode).output().unwrap();
+    assert!(resumed.status.success(), "{}", text(&resumed));
+    for file in ["eval.csv", "train.csv"] {
+        assert_eq!(rows_without_wall(&killed.join(file)), rows_without_wall(&whole.join(file)), "{file}");
+    }
+}
+
+fn column_count(path: &Path) -> usize {
+    std::fs::read_to_string(path).map(|t| t.lines().count().saturating_sub(1)).unwrap_or(0)
+}
+
+/// A grid with TD-MPC and a `py:` agent, a failing `py:` cell among them, then its report.
+#[test]
+fn a_python_agent_joins_a_grid_and_its_report() {
+    let dir = tempdir("agents", "grid");
+    let suite = dir.join("mine.toml");
+    let text_of_suite = format!(
+        r#"name = "mine"
+tasks = ["{TASK}"]
+algos = ["tdmpc", "{LEARNER}", "py:myagents:Nan"]
+seeds = [1]
+env_steps = 300
+eval_every = 150
+eval_episodes = 2
+out = {:?}
+
+[algo.tdmpc]
+seed_steps = 100
+num_samples = 32
+num_elites = 4
+mlp_dim = 32
+
+[algo."{LEARNER}"]
+sigma = 0.3
+"#,
+        dir.join("runs").display().to_string()
+    );
+    std::fs::write(&suite, text_of_suite).unwrap();
+    let grid = bench().args(["grid", "--jobs", "1"]).arg(&suite).output().unwrap();
+    let said = text(&grid);
+    assert!(!grid.status.success(), "{said}");
+    assert!(said.contains("1 of 3 cells failed") && said.contains("py:myagents:Nan.act returned"), "{said}");
+    let cell = |algo: &str| dir.join("runs/gym-myenvs-MyLine-v0").join(algo).join("seed_1");
+    assert!(cell("tdmpc").join("done").exists() && cell("py-random_search-RandomSearch").join("done").exists());
+    let failed = std::fs::read_to_string(cell("py-myagents-Nan").join("failed.txt")).unwrap();
+    assert!(failed.contains("not finite"), "{failed}");
+    let status = bench().arg("status").arg(&suite).output().unwrap();
+    assert_eq!(text(&status).matches(" done ").count(), 2, "{}", text(&status));
+
+    let report = dir.join("report");
+    let out = bench().arg("report").arg(dir.join("runs")).arg("--out").arg(&report).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let aggregate = std::fs::read_to_string(report.join("aggregate.csv")).unwrap();
+    assert!(aggregate.contains(&format!(",{TASK},{LEARNER},300,1,")), "{aggregate}");
+    assert!(aggregate.contains(&format!(",{TASK},tdmpc,300,1,")), "{aggregate}");
+}
+
+/// Each way of breaking the protocol: one message naming the agent, the method, the env step
+/// and what was expected (the agent's own exceptions with their traceback); a run that fails
+/// before it starts leaves nothing behind.
+#[test]
+fn bad_agents_fail_with_what_was_wrong() {
+    let dir = tempdir("agents", "bad");
+    let cases: [(&str, &str, bool); 12] = [
+        ("py:nosuchmodule:Agent", "py:nosuchmodule:Agent: importing 'nosuchmodule' failed: ModuleNotFoundError", false),
+        ("py:myagents:Nope", "myagents has no class 'Nope' (its classes: ", false),
+        (
+            "py:myagents:NoObserve",
+            "py:myagents:NoObserve has no method observe: an agent implements act, observe",
+            false,
+        ),
+        ("py:my-agents:X", "unknown algorithm \"py:my-agents:X\": <module> is a dotted Python module name", false),
+        (
+            "py:myagents:Wide",
+            "py:myagents:Wide.act returned array([0., 0.], dtype=float32) at env step 0: shape (2,), not (1,)",
+            false,
+        ),
+        ("py:myagents:Nan", "at env step 0: not finite; expected an element of Box(-1.0, 1.0, (1,), float32)", false),
+        (
+            "py:myagents:Far",
+            "py:myagents:Far.act returned array([2.], dtype=float32) at env step 0: out of bounds",
+            false,
+        ),
+        ("py:myagents:Ints", "dtype int64, not a float dtype", false),
+        ("py:myagents:Listed", "py:myagents:Listed.act returned [0.0] at env step 0: a list, not a numpy array", false),
+        (
+            "py:myagents:Raises",
+            "py:myagents:Raises.act at env step 0: Python raised ValueError(\"my agent's own bug\")",
+            true,
+        ),
+        (
+            "py:myagents:RaisesInObserve",
+            "py:myagents:RaisesInObserve.observe at env step 0: Python raised RuntimeError('observe broke')",
+            true,
+        ),
+        (
+            "py:myagents:Wordy",
+            "py:myagents:Wordy.observe returned 'loss': 'high' at env step 0: expected a number",
+            false,
+        ),
+    ];
+    for (algo, expected, traceback) in cases {
+        let out: PathBuf = dir.join(algo.replace(':', "-"));
+        let run = train(algo, &out, (100, 100), &[]).output().unwrap();
+        let said = text(&run);
+        assert_eq!(run.status.code(), Some(1), "{algo}: {said}");
+        assert!(said.contains(expected), "{algo}: expected {expected:?} in: {said}");
+        assert!(!said.contains("panicked"), "{algo}: {said}");
+        assert_eq!(said.contains("Traceback"), traceback, "{algo}: a traceback only for the agent's own code: {said}");
+    }
+    // Refused before the run began: nothing left behind.
+    for algo in ["py:nosuchmodule:Agent", "py:myagents:Nope", "py:myagents:NoObserve", "py:my-agents:X"] {
+        assert!(!dir.join(algo.replace(':', "-")).exists(), "{algo} left its --out");
+    }
+    let save = train("py:myagents:RaisesInSave", &dir.join("save"), (200, 100), &[]).output().unwrap();
+    assert!(
+        text(&save).contains("py:myagents:RaisesInSave.save at env step 50: Python raised RuntimeError('save broke')"),
+        "{}",
+        text(&save)
+    );
+}
