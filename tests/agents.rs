@@ -110,7 +110,8 @@ fn column_count(path: &Path) -> usize {
     std::fs::read_to_string(path).map(|t| t.lines().count().saturating_sub(1)).unwrap_or(0)
 }
 
-/// A grid with TD-MPC and a `py:` agent, a failing `py:` cell among them, then its report.
+/// A grid with TD-MPC, `sb3:TD3`, `sb3:PPO` and a `py:` agent, a failing `py:` cell among
+/// them, then its report.
 #[test]
 fn a_python_agent_joins_a_grid_and_its_report() {
     let dir = tempdir("agents", "grid");
@@ -118,7 +119,7 @@ fn a_python_agent_joins_a_grid_and_its_report() {
     let text_of_suite = format!(
         r#"name = "mine"
 tasks = ["{TASK}"]
-algos = ["tdmpc", "{LEARNER}", "py:myagents:Nan"]
+algos = ["tdmpc", "sb3:TD3", "sb3:PPO", "{LEARNER}", "py:myagents:Nan"]
 seeds = [1]
 env_steps = 300
 eval_every = 150
@@ -131,6 +132,13 @@ num_samples = 32
 num_elites = 4
 mlp_dim = 32
 
+[algo."sb3:TD3"]
+learning_starts = 100
+
+[algo."sb3:PPO"]
+n_steps = 64
+batch_size = 32
+
 [algo."{LEARNER}"]
 sigma = 0.3
 "#,
@@ -140,20 +148,58 @@ sigma = 0.3
     let grid = bench().args(["grid", "--jobs", "1"]).arg(&suite).output().unwrap();
     let said = text(&grid);
     assert!(!grid.status.success(), "{said}");
-    assert!(said.contains("1 of 3 cells failed") && said.contains("py:myagents:Nan.act returned"), "{said}");
+    assert!(said.contains("1 of 5 cells failed") && said.contains("py:myagents:Nan.act returned"), "{said}");
     let cell = |algo: &str| dir.join("runs/gym-myenvs-MyLine-v0").join(algo).join("seed_1");
-    assert!(cell("tdmpc").join("done").exists() && cell("py-random_search-RandomSearch").join("done").exists());
+    for done in ["tdmpc", "sb3-TD3", "sb3-PPO", "py-random_search-RandomSearch"] {
+        assert!(cell(done).join("done").exists(), "{done}: {said}");
+    }
     let failed = std::fs::read_to_string(cell("py-myagents-Nan").join("failed.txt")).unwrap();
     assert!(failed.contains("not finite"), "{failed}");
     let status = bench().arg("status").arg(&suite).output().unwrap();
-    assert_eq!(text(&status).matches(" done ").count(), 2, "{}", text(&status));
+    assert_eq!(text(&status).matches(" done ").count(), 4, "{}", text(&status));
 
     let report = dir.join("report");
     let out = bench().arg("report").arg(dir.join("runs")).arg("--out").arg(&report).output().unwrap();
     assert!(out.status.success(), "{}", text(&out));
     let aggregate = std::fs::read_to_string(report.join("aggregate.csv")).unwrap();
     assert!(aggregate.contains(&format!(",{TASK},{LEARNER},300,1,")), "{aggregate}");
-    assert!(aggregate.contains(&format!(",{TASK},tdmpc,300,1,")), "{aggregate}");
+    for algo in ["tdmpc", "sb3:TD3", "sb3:PPO"] {
+        assert!(aggregate.contains(&format!(",{TASK},{algo},300,1,")), "{algo}: {aggregate}");
+    }
+    // An SB3 algorithm's manifest reads its arguments back from the model it built.
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cell("sb3-PPO").join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        (manifest["sb3"]["sb3_arguments"]["n_steps"].as_u64(), manifest["config"]["n_steps"].as_str()),
+        (Some(64), Some("64"))
+    );
+}
+
+/// Any SB3 algorithm by name, on the SAC baseline's loop; one that cannot act in the task's
+/// action space, an unknown name and the arguments the suite sets are refused before anything
+/// is written.
+#[test]
+fn sb3_algorithms_by_name_are_checked_before_anything_is_written() {
+    let dir = tempdir("agents", "sb3");
+    for (algo, extra, expected) in [
+        ("sb3:DQN", &[][..], "sb3:DQN cannot act in this task's action space Box(-1.0, 1.0, (1,), float32)"),
+        (
+            "sb3:TD4",
+            &[],
+            "stable-baselines3 2.9.2 has no algorithm 'TD4' (did you mean sb3:TD3?); its algorithms: sb3:A2C",
+        ),
+        ("sb3:PPO", &["--set", "seed=3"], "sb3:PPO seed: set by the suite"),
+        ("sb3:PPO", &["--set", "n_step=3"], "sb3:PPO has no hyperparameter 'n_step'; did you mean n_steps"),
+        ("sb3:TD3", &["--set", "learning_rate=-1"], "sb3:TD3 learning_rate=-1: expected a positive number"),
+        ("sb3:my-algo", &[], "unknown algorithm \"sb3:my-algo\": <Name> is a class name"),
+    ] {
+        let out = dir.join("run");
+        let run = train(algo, &out, (100, 100), extra).output().unwrap();
+        let said = text(&run);
+        assert!(!run.status.success() && said.contains(expected), "{algo}: expected {expected:?} in: {said}");
+        assert!(!said.contains("Traceback") && !said.contains("panicked"), "{algo}: {said}");
+        assert!(!out.exists(), "{algo} left its --out");
+    }
 }
 
 /// Each way of breaking the protocol: one message naming the agent, the method, the env step

@@ -209,7 +209,7 @@ fn bad_suite_files_fail_before_any_cell_starts() {
         (
             good.replace(r#"algos = ["tdmpc"]"#, r#"algos = ["tdmpc", "sac"]"#)
                 .replace("learning_starts = 200", "learning_starts = 200\ndevice = \"cuda\""),
-            "SAC baselines run SB3 on the CPU",
+            "SAC runs SB3 on the CPU: drop --device",
         ),
         (
             good.replace(r#"algos = ["tdmpc"]"#, r#"algos = ["tdmpc", "sac"]"#)

@@ -1,4 +1,4 @@
-"""Gradient updates per second of SB3 SAC under each protocol of python/tdmpc_bench/sac.py,
+"""Gradient updates per second of SB3 SAC under each protocol of python/tdmpc_bench/sb3.py (sac.py before it ran any SB3 algorithm),
 on DMControl cup-catch dimensions (8-dim observations, 2-dim actions), at 1 and 2 torch
 threads: the median over repetitions of `model.train(gradient_steps=50)` on a replay buffer
 of random transitions. Run from the repository root with the project venv:
@@ -17,7 +17,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from stable_baselines3 import SAC  # noqa: E402
 
-from tdmpc_bench import sac as protocols  # noqa: E402
+from tdmpc_bench import sb3 as protocols  # noqa: E402
 
 OBS, ACT, STEPS, REPS = 8, 2, 50, 7
 

@@ -10,11 +10,15 @@ use crate::protocol::{EVAL_EPISODES, EVAL_EVERY_ENV_STEPS};
 use crate::run::{Identity, RunKey};
 use crate::{Result, SuiteError};
 
-/// The algorithms a run can train: the suite's own, and an agent of the user's in Python.
+/// The algorithms a run can train: the suite's own, any stable-baselines3 algorithm, and an
+/// agent of the user's in Python.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Algo {
     Tdmpc,
     Sac,
+    /// `sb3:<Name>`: stable-baselines3's algorithm `Name` (TD3, PPO, ...; sb3-contrib's where
+    /// installed) on SB3's defaults, on the SAC baseline's loop (python/tdmpc_bench/sb3.py).
+    Sb3(String),
     /// `py:<module>:<Class>`: the class `Class` of the module `module`, imported from
     /// PYTHONPATH (docs/agents.md).
     Py {
@@ -27,11 +31,12 @@ impl Algo {
     /// The built-in algorithms.
     pub const BUILT_IN: [Algo; 2] = [Algo::Tdmpc, Algo::Sac];
 
-    /// The name runs, rows and suite files use: `tdmpc`, `sac`, `py:<module>:<Class>`.
+    /// The name runs, rows and suite files use: `tdmpc`, `sac`, `sb3:<Name>`, `py:<module>:<Class>`.
     pub fn name(&self) -> String {
         match self {
             Algo::Tdmpc => "tdmpc".into(),
             Algo::Sac => "sac".into(),
+            Algo::Sb3(name) => format!("sb3:{name}"),
             Algo::Py { module, class } => format!("py:{module}:{class}"),
         }
     }
@@ -46,12 +51,16 @@ impl Algo {
             return Ok(built_in);
         }
         let unknown = |why: &str| SuiteError::UnknownAlgo { name: name.into(), why: why.into() };
-        let Some(spec) = name.strip_prefix("py:") else { return Err(unknown("")) };
-        let (module, class) = spec.rsplit_once(':').ok_or_else(|| unknown(": py: agents are py:<module>:<Class>"))?;
         let identifier = |s: &str| {
             s.chars().next().is_some_and(|c| c.is_alphabetic() || c == '_')
                 && s.chars().all(|c| c.is_alphanumeric() || c == '_')
         };
+        if let Some(sb3) = name.strip_prefix("sb3:") {
+            // Which names SB3 has is the interpreter's to say (algo::config).
+            return if identifier(sb3) { Ok(Algo::Sb3(sb3.into())) } else { Err(unknown(": <Name> is a class name")) };
+        }
+        let Some(spec) = name.strip_prefix("py:") else { return Err(unknown("")) };
+        let (module, class) = spec.rsplit_once(':').ok_or_else(|| unknown(": py: agents are py:<module>:<Class>"))?;
         if !module.split('.').all(identifier) || !identifier(class) {
             return Err(unknown(": <module> is a dotted Python module name and <Class> a Python identifier"));
         }

@@ -77,7 +77,9 @@ pub enum SuiteError {
         horizon + 1
     )]
     EpisodesTooShort { task: String, length: usize, horizon: usize },
-    #[error("unknown algorithm {name:?}{why}: use tdmpc, sac or py:<module>:<Class> (your own agent: docs/agents.md)")]
+    #[error(
+        "unknown algorithm {name:?}{why}: use tdmpc, sac, sb3:<Name> (a stable-baselines3 algorithm) or py:<module>:<Class> (your own agent: docs/agents.md)"
+    )]
     UnknownAlgo { name: String, why: String },
     #[error("{key}={value:?}: expected {expected}")]
     Setting { key: String, value: String, expected: String },

@@ -36,8 +36,8 @@ pub fn for_run(
     }
     let random_key = match args.algo {
         Algo::Tdmpc => Some("seed_steps"),
-        Algo::Sac => Some("learning_starts"),
-        Algo::Py { .. } => None, // its own business
+        Algo::Sac | Algo::Sb3(_) => Some("learning_starts"), // the off-policy ones have it
+        Algo::Py { .. } => None,                             // its own business
     };
     let random = |key| config.get(key).and_then(Value::as_str).and_then(|v| v.parse::<u64>().ok());
     if let Some((random_key, random)) = random_key.and_then(|k| Some((k, random(k)?))).filter(|&(_, r)| r >= budget) {

@@ -3,7 +3,7 @@
 //! [`build`], and one name in [`Algo`]. A user's Python agent is one of them ([`py_agent`]).
 
 mod py_agent;
-mod sac;
+mod sb3;
 mod tdmpc;
 
 pub use tdmpc::{TRAINING_LOOP, obs_shape};
@@ -108,7 +108,7 @@ pub enum Stopped {
 pub fn config(args: &TrainArgs) -> Result<Map<String, Value>> {
     match &args.algo {
         Algo::Tdmpc => tdmpc::config(args),
-        Algo::Sac => sac::config(args),
+        Algo::Sac | Algo::Sb3(_) => sb3::config(args),
         Algo::Py { .. } => py_agent::config(args),
     }
 }
@@ -132,7 +132,7 @@ pub fn with_keys_added_later(mut identity: Identity) -> Identity {
 pub fn build(args: &TrainArgs, seed: i64, resuming: bool) -> Result<Box<dyn Algorithm>> {
     Ok(match &args.algo {
         Algo::Tdmpc => Box::new(tdmpc::Tdmpc::new(args, seed, resuming)?),
-        Algo::Sac => Box::new(sac::Sac::new(args, seed)?),
+        Algo::Sac | Algo::Sb3(_) => Box::new(sb3::Sb3::new(args, seed)?),
         Algo::Py { .. } => Box::new(py_agent::PyAgent::new(args)?),
     })
 }

@@ -1,6 +1,9 @@
-"""Stable-baselines3 SAC on the suite's environments, driven from Rust (crates/suite/src/algo/sac.rs).
+"""Stable-baselines3 algorithms on the suite's environments, driven from Rust
+(crates/suite/src/algo/sb3.rs): the SAC baseline (`sac`, with its named protocols) and any
+SB3 algorithm by class name (`sb3:TD3`, `sb3:PPO`, ...; sb3-contrib's too where it is
+installed), on SB3's defaults and the run's `--set` arguments.
 
-The environment SAC trains on is the Rust one (`handle`): the same env factory, action
+The environment they train on is the Rust one (`handle`): the same env factory, action
 repeat, observation flattening, action scaling and training-episode seeds as TD-MPC. The
 Rust side runs evaluation, writes every CSV row and decides when to checkpoint; this module
 only builds, trains, queries, saves and loads the SB3 model.
@@ -17,7 +20,9 @@ import torch  # before anything that may load MuJoCo's GL stack (docs/architectu
 import torch._dynamo  # noqa: F401  (SB3 imports it; triton segfaults if MuJoCo's EGL came first)
 import gymnasium as gym
 import numpy as np
+import stable_baselines3
 from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
 # Named SAC protocols: SB3 arguments, where they come from, and what of the source SB3
@@ -137,8 +142,9 @@ def policy_for(space):
 
 
 class EpisodeLosses(BaseCallback):
-    """At each episode end, note SAC's latest losses and its update count for that episode's
-    train.csv row."""
+    """At each episode end, note the algorithm's latest value and policy losses (SAC's, TD3's
+    and DDPG's critic and actor loss; PPO's and A2C's value and policy-gradient loss) and its
+    update count for that episode's train.csv row."""
 
     def __init__(self):
         super().__init__()
@@ -147,14 +153,48 @@ class EpisodeLosses(BaseCallback):
     def _on_step(self):
         if bool(self.locals["dones"][0]):
             values = self.model.logger.name_to_value
-            self.rows.append((values.get("train/critic_loss"), values.get("train/actor_loss"),
-                              int(self.model._n_updates)))
+            value = values.get("train/critic_loss", values.get("train/value_loss"))
+            policy = values.get("train/actor_loss", values.get("train/policy_gradient_loss"))
+            self.rows.append((value, policy, int(self.model._n_updates)))
         return True
 
 
 class UserError(ValueError):
-    """A bad SAC setting, with a message for the user: shown without a traceback (see
+    """A bad setting, with a message for the user: shown without a traceback (see
     gym::python::to_error)."""
+
+
+def algorithms():
+    """SB3's algorithms by class name, and sb3-contrib's where it is installed."""
+    modules = [stable_baselines3]
+    try:
+        import sb3_contrib
+
+        modules.append(sb3_contrib)
+    except ImportError:
+        pass
+    return {name: cls for module in modules for name, cls in vars(module).items()
+            if isinstance(cls, type) and issubclass(cls, BaseAlgorithm)}
+
+
+def algorithm(algo):
+    """The SB3 class of the suite's algorithm name: SAC for `sac`, TD3 for `sb3:TD3`, ..."""
+    if algo == "sac":
+        return SAC
+    name = algo.removeprefix("sb3:")
+    found = algorithms()
+    if name not in found:
+        near = difflib.get_close_matches(name, sorted(found), n=2)
+        hint = f" (did you mean {', '.join('sb3:' + n for n in near)}?)" if near else ""
+        raise UserError(f"{algo}: stable-baselines3 {stable_baselines3.__version__} has no algorithm {name!r}{hint}; "
+                        f"its algorithms: {', '.join('sb3:' + n for n in sorted(found))} (sb3-contrib's join them "
+                        f"where it is installed in the venv)")
+    return found[name]
+
+
+def _label(algo):
+    """How messages name the algorithm: SAC for the baseline, sb3:<Name> otherwise."""
+    return "SAC" if algo == "sac" else algo
 
 
 # SAC's arguments that the suite sets itself, each with where the user sets it instead.
@@ -168,19 +208,20 @@ SET_BY_THE_SUITE = {
 }
 
 
-def parse_overrides(pairs):
-    """[(key, text)] -> SAC keyword arguments. Values are Python literals (3e-4, 'auto',
-    [256, 256]); a key that SAC does not take is an error naming the near ones."""
-    known = set(inspect.signature(SAC.__init__).parameters) - {"self"} - set(SET_BY_THE_SUITE)
+def parse_overrides(pairs, algo="sac"):
+    """[(key, text)] -> keyword arguments of the algorithm. Values are Python literals (3e-4,
+    'auto', [256, 256]); a key that the algorithm does not take is an error naming the near ones."""
+    label = _label(algo)
+    known = set(inspect.signature(algorithm(algo).__init__).parameters) - {"self"} - set(SET_BY_THE_SUITE)
     kwargs = {}
     for key, text in pairs:
         if key in SET_BY_THE_SUITE:
-            raise UserError(f"SAC {key}: set by the suite, not by --set or a suite's [algo.sac] table: "
+            raise UserError(f"{label} {key}: set by the suite, not by --set or a suite's [algo.\"{algo}\"] table: "
                             f"{SET_BY_THE_SUITE[key]}")
         if key not in known:
             near = difflib.get_close_matches(key, sorted(known), n=3)
             hint = f"; did you mean {', '.join(near)}?" if near else ""
-            raise UserError(f"SAC has no hyperparameter {key!r}{hint} (SAC takes: {', '.join(sorted(known))})")
+            raise UserError(f"{label} has no hyperparameter {key!r}{hint} ({label} takes: {', '.join(sorted(known))})")
         try:
             kwargs[key] = ast.literal_eval(text)
         except (ValueError, SyntaxError):
@@ -233,13 +274,13 @@ CHECKS = {
 }
 
 
-def check(params):
+def check(params, algo="sac"):
     for key, (ok, expected) in CHECKS.items():
         if key in params and not ok(params[key]):
             value = params[key]
             # 1e6 is a float to Python: say how to write it.
             whole = f" (write {value!r} as {int(value)})" if isinstance(value, float) and value.is_integer() else ""
-            raise UserError(f"SAC {key}={value!r}: expected {expected}{whole}")
+            raise UserError(f"{_label(algo)} {key}={value!r}: expected {expected}{whole}")
 
 
 def protocol_action_repeat(pairs):
@@ -267,26 +308,73 @@ def resolve(pairs, domain, agent_steps):
     return name, params
 
 
-def resolved(pairs, domain, agent_steps):
-    """The hyperparameters a run uses, as strings, with the protocol's name."""
+def resolve_sb3(algo, pairs):
+    """-> the keyword arguments of `sb3:<Name>`: SB3's defaults, then the overrides."""
+    params = parse_overrides(pairs, algo)
+    check(params, algo)
+    return params
+
+
+def resolved(algo, pairs, domain, agent_steps):
+    """The hyperparameters a run uses, as strings: for `sac`, its protocol's name and every
+    argument it resolves to; for `sb3:<Name>`, the arguments given (the rest are SB3's
+    defaults, which the manifest's `sb3` section reads back from the model)."""
+    if algo != "sac":
+        return [(k, repr(v)) for k, v in sorted(resolve_sb3(algo, pairs).items())]
     name, params = resolve(pairs, domain, agent_steps)
     return [("sac_protocol", name)] + [(k, repr(v)) for k, v in sorted(params.items())]
 
 
-def make(handle, obs_shape, action_dim, seed, threads, pairs, domain, agent_steps):
+def make(handle, obs_shape, action_dim, seed, threads, algo, pairs, domain, agent_steps):
     torch.set_num_threads(threads)
-    _, params = resolve(pairs, domain, agent_steps)
+    params = resolve(pairs, domain, agent_steps)[1] if algo == "sac" else resolve_sb3(algo, pairs)
     # SB3 allocates the whole buffer, and each checkpoint writes it all (SB3's 1M default of
     # 84 x 84 frame stacks: over 100 GB): one longer than the run can fill is cut to the run's
     # length plus one rollout's overshoot, so it keeps and samples exactly the same transitions
     # (learn() is asked for the steps left each time, so overshoots do not add up; a rollout
     # counted in episodes has no such bound: that buffer stays as asked).
-    freq = params["train_freq"]
-    rollout = freq if isinstance(freq, int) else freq[0] if freq[1] == "step" else None
-    if rollout is not None:
-        params["buffer_size"] = min(params["buffer_size"], int(agent_steps) + rollout)
+    cls = algorithm(algo)
+    defaults = {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()}
+    if "buffer_size" in defaults and "train_freq" in defaults:  # off-policy: a replay buffer
+        params = {"buffer_size": defaults["buffer_size"], "train_freq": defaults["train_freq"], **params}
+        freq = params["train_freq"]
+        rollout = freq if isinstance(freq, int) else freq[0] if freq[1] == "step" else None
+        if rollout is not None:
+            params["buffer_size"] = min(params["buffer_size"], int(agent_steps) + rollout)
     env = RustEnv(handle, obs_shape, action_dim)
-    return SAC(policy_for(env.observation_space), env, seed=seed, device="cpu", verbose=0, **params)
+    try:
+        return cls(policy_for(env.observation_space), env, seed=seed, device="cpu", verbose=0, **params)
+    except AssertionError as e:
+        if "only supports" not in str(e):
+            raise
+        raise UserError(f"{_label(algo)} cannot act in this task's action space {env.action_space}: {e} (the suite's "
+                        f"SB3 algorithms act in Box action spaces)") from None
+
+
+def _plain(value):
+    """A model attribute as JSON holds it: numbers, text, lists and dicts as they are; SB3's
+    train frequency as [n, unit]; anything else (a schedule, a class) by its repr."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value if not isinstance(value, float) or math.isfinite(value) else repr(value)
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if hasattr(value, "frequency") and hasattr(value, "unit"):
+        return [value.frequency, value.unit.value]
+    return repr(value)
+
+
+def describe_sb3(model, algo):
+    """The manifest's record of an `sb3:<Name>` run (JSON): every constructor argument as the
+    built model holds it (read back, not as asked), with SB3's version."""
+    cls = type(model)
+    held = {k: _plain(getattr(model, k)) for k in inspect.signature(cls.__init__).parameters
+            if k not in ("self", *SET_BY_THE_SUITE) and hasattr(model, k)}
+    held["policy_net_arch"] = _plain(getattr(model.policy, "net_arch", None))
+    return json.dumps({"name": algo, "source": f"stable-baselines3 {stable_baselines3.__version__}'s {cls.__name__} "
+                       f"defaults ({cls.__module__}), with the run's --set arguments", "sb3_arguments": held,
+                       "deviations": []})
 
 
 def describe(model, name, repeat, agent_steps):
@@ -374,13 +462,15 @@ def act(model, obs):
 
 def save(model, model_path, buffer_path):
     model.save(model_path)
-    model.save_replay_buffer(buffer_path)
+    if hasattr(model, "save_replay_buffer"):  # off-policy algorithms
+        model.save_replay_buffer(buffer_path)
 
 
-def load(handle, obs_shape, action_dim, threads, model_path, buffer_path):
+def load(handle, obs_shape, action_dim, threads, algo, model_path, buffer_path):
     """The model and replay buffer that `save` wrote (the caller then reseeds it)."""
     torch.set_num_threads(threads)
     env = RustEnv(handle, obs_shape, action_dim)
-    model = SAC.load(model_path, env=env, device="cpu")
-    model.load_replay_buffer(buffer_path)
+    model = algorithm(algo).load(model_path, env=env, device="cpu")
+    if hasattr(model, "load_replay_buffer"):
+        model.load_replay_buffer(buffer_path)
     return model

@@ -1,6 +1,7 @@
-//! Stable-baselines3 SAC on exactly the environments TD-MPC sees: SB3 trains on the Rust
-//! environment (the same factory, action repeat and training-episode seeds) through
-//! python/tdmpc_bench/sac.py, which only builds, trains, queries, saves and loads the model.
+//! Stable-baselines3 on exactly the environments TD-MPC sees: the SAC baseline (`sac`, with
+//! its named protocols) and any SB3 algorithm by class name (`sb3:TD3`, `sb3:PPO`, ...) train on
+//! the Rust environment (the same factory, action repeat and training-episode seeds) through
+//! python/tdmpc_bench/sb3.py, which only builds, trains, queries, saves and loads the model.
 
 use std::path::Path;
 use std::time::Instant;
@@ -11,23 +12,29 @@ use pyo3::prelude::*;
 use serde_json::{Map, Value, json};
 
 use crate::algo::{Algorithm, EvaluationTiming, Stopped, box_action_dim};
-use crate::args::TrainArgs;
+use crate::args::{Algo, TrainArgs};
 use crate::protocol::{self, Actor};
 use crate::run::{Progress, RunDir, TrainRow, seconds_since};
 use crate::{Result, SuiteError, py_err};
 
-const MODULE: &str = "tdmpc_bench.sac";
-const SOURCE: &str = include_str!("../../../../python/tdmpc_bench/sac.py");
-const SOURCE_PATH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tdmpc_bench/sac.py");
+const MODULE: &str = "tdmpc_bench.sb3";
+const SOURCE: &str = include_str!("../../../../python/tdmpc_bench/sb3.py");
+const SOURCE_PATH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tdmpc_bench/sb3.py");
 
-/// The files of a SAC checkpoint: SB3's model and its replay buffer.
+/// The files of a checkpoint: SB3's model and its replay buffer (off-policy algorithms), named
+/// when SAC was the only SB3 algorithm here, so that older checkpoints resume.
 const MODEL: &str = "sac_model.zip";
 const BUFFER: &str = "sac_replay.pkl";
 /// The updates counted into train.csv rows so far. SB3's own count can be one ahead at a
 /// checkpoint (an update after the last finished episode, which the next row counts).
 const COUNTED: &str = "sac_updates_counted.txt";
 
-fn sac_module(py: Python<'_>) -> Result<Bound<'_, PyModule>> {
+/// How messages name an algorithm: SAC for the baseline, `sb3:<Name>` for the others.
+fn label(algo: &str) -> &str {
+    if algo == "sac" { "SAC" } else { algo }
+}
+
+fn sb3_module(py: Python<'_>) -> Result<Bound<'_, PyModule>> {
     Ok(gym::python::load_module(py, MODULE, SOURCE_PATH, SOURCE)?)
 }
 
@@ -50,13 +57,14 @@ fn split_overrides(args: &TrainArgs) -> Result<(usize, Vec<(String, String)>)> {
     Ok((repeat, sb3))
 }
 
-/// The action repeat the run's SAC protocol sets for DMControl and Meta-World tasks, if any.
+/// The action repeat the run's SAC protocol sets for DMControl and Meta-World tasks, if any
+/// (`sb3:` algorithms have no protocols: they take the task's).
 fn protocol_action_repeat(args: &TrainArgs) -> Result<Option<usize>> {
-    if args.task.family() == gym::Family::Gym {
+    if args.task.family() == gym::Family::Gym || args.algo != Algo::Sac {
         return Ok(None);
     }
     Python::attach(|py| {
-        sac_module(py)?
+        sb3_module(py)?
             .call_method1("protocol_action_repeat", (args.overrides.clone(),))
             .and_then(|r| r.extract())
             .map_err(py_err(py, "SAC protocol"))
@@ -72,29 +80,31 @@ fn domain(args: &TrainArgs) -> &str {
     }
 }
 
-/// The run's SAC protocol (`--set sac_protocol=NAME`, default sac.py's DEFAULT_PROTOCOL),
-/// SB3's hyperparameters as resolved from it and the overrides, and the action repeat;
-/// checks the overrides against SAC's signature.
+/// The run's hyperparameters and action repeat: for `sac`, its SAC protocol (`--set
+/// sac_protocol=NAME`, default sb3.py's DEFAULT_PROTOCOL) and SB3's arguments as resolved from
+/// it and the overrides; for `sb3:<Name>`, the overrides. Checks them against the algorithm's
+/// signature.
 pub fn config(args: &TrainArgs) -> Result<Map<String, Value>> {
     if args.device != tch::Device::Cpu {
-        return Err(SuiteError::Device(
-            "the SAC baselines run SB3 on the CPU: drop --device (in a suite, the device key of its sac cells)".into(),
-        ));
+        return Err(SuiteError::Device(format!(
+            "{} runs SB3 on the CPU: drop --device (in a suite, the device key of its cells)",
+            label(&args.algo.name())
+        )));
     }
     let (repeat, sb3) = split_overrides(args)?;
     let agent_steps = args.env_steps / repeat as u64;
     let params: Vec<(String, String)> = Python::attach(|py| {
-        sac_module(py)?
-            .call_method1("resolved", (sb3, domain(args), agent_steps))
+        sb3_module(py)?
+            .call_method1("resolved", (args.algo.name(), sb3, domain(args), agent_steps))
             .and_then(|p| p.extract())
-            .map_err(py_err(py, "SAC hyperparameters"))
+            .map_err(py_err(py, &format!("{} hyperparameters", label(&args.algo.name()))))
     })?;
     let mut config: Map<String, Value> = params.into_iter().map(|(k, v)| (k, json!(v))).collect();
     config.insert("action_repeat".into(), json!(repeat.to_string()));
     Ok(config)
 }
 
-/// The losses sac.py's `learn` notes at a finished episode: critic, actor (None before the
+/// The losses sb3.py's `learn` notes at a finished episode: critic, actor (None before the
 /// first update), and SB3's update count.
 type EpisodeLosses = (Option<f64>, Option<f64>, u64);
 
@@ -107,7 +117,7 @@ struct EpisodeEnd {
     agent_step: u64,
 }
 
-/// The Rust environment as SB3 sees it (sac.py's RustEnv wraps it in a gymnasium.Env).
+/// The Rust environment as SB3 sees it (sb3.py's RustEnv wraps it in a gymnasium.Env).
 #[pyclass(unsendable)]
 struct EnvHandle {
     env: ActionRepeat<PyEnv>,
@@ -154,12 +164,15 @@ impl EnvHandle {
     }
 }
 
-/// A SAC run: the SB3 model and the env handle it trains on.
+/// An SB3 run: the model and the env handle it trains on.
 #[derive(Debug)]
-pub struct Sac {
+pub struct Sb3 {
+    /// The algorithm's name as sb3.py takes it: `sac` or `sb3:<Name>`.
+    algo: String,
     config: Map<String, Value>,
-    /// The manifest's `sac_protocol` section (sac.py's describe).
-    protocol: Value,
+    /// The manifest's section on the model (sb3.py's describe): `sac_protocol` for the SAC
+    /// baseline, `sb3` for the others.
+    protocol: (&'static str, Value),
     repeat: usize,
     budget: u64,
     threads: usize,
@@ -172,7 +185,7 @@ pub struct Sac {
     updates_so_far: u64,
 }
 
-impl Sac {
+impl Sb3 {
     pub fn new(args: &TrainArgs, seed: i64) -> Result<Self> {
         let config = config(args)?;
         let (repeat, sb3) = split_overrides(args)?;
@@ -183,24 +196,29 @@ impl Sac {
         };
         let dims = (obs_shape, box_action_dim(&env, args)?);
         let budget = args.env_steps / repeat as u64;
-        let name = config.get("sac_protocol").and_then(Value::as_str).unwrap_or_default().to_string();
+        let algo = args.algo.name();
         Python::attach(|py| {
-            let module = sac_module(py)?;
+            let module = sb3_module(py)?;
             let handle = Py::new(py, EnvHandle::new(env, args.seed)).map_err(py_err(py, "creating the env handle"))?;
+            let built = (&handle, &dims.0, dims.1, seed, args.threads, &algo, sb3, domain(args), budget);
             let model = module
-                .call_method1("make", (&handle, &dims.0, dims.1, seed, args.threads, sb3, domain(args), budget))
-                .map_err(py_err(py, "building the SAC model"))?;
-            let text: String = module
-                .call_method1("describe", (&model, name, repeat, budget))
+                .call_method1("make", built)
+                .map_err(py_err(py, &format!("building the {} model", label(&algo))))?;
+            let (section, described) = match config.get("sac_protocol").and_then(Value::as_str) {
+                Some(name) => ("sac_protocol", module.call_method1("describe", (&model, name, repeat, budget))),
+                None => ("sb3", module.call_method1("describe_sb3", (&model, &algo))),
+            };
+            let text: String = described
                 .and_then(|t| t.extract())
-                .map_err(py_err(py, "describing the SAC protocol"))?;
+                .map_err(py_err(py, &format!("describing the {} model", label(&algo))))?;
             let protocol = serde_json::from_str(&text).map_err(|e| SuiteError::Manifest {
-                path: "sac_protocol (from sac.py's describe)".into(),
+                path: format!("{section} (from sb3.py's describe)").into(),
                 message: e.to_string(),
             })?;
-            Ok(Sac {
+            Ok(Sb3 {
+                algo,
                 config,
-                protocol,
+                protocol: (section, protocol),
                 repeat,
                 budget,
                 threads: args.threads,
@@ -213,13 +231,13 @@ impl Sac {
     }
 }
 
-impl Algorithm for Sac {
+impl Algorithm for Sb3 {
     fn config(&self) -> Map<String, Value> {
         self.config.clone()
     }
 
     fn sections(&self) -> Map<String, Value> {
-        Map::from_iter([("sac_protocol".to_string(), self.protocol.clone())])
+        Map::from_iter([(self.protocol.0.to_string(), self.protocol.1.clone())])
     }
 
     fn action_repeat(&self) -> usize {
@@ -233,7 +251,7 @@ impl Algorithm for Sac {
     /// SB3 learns up to `until`, or up to `train_freq - 1` steps past it (it collects whole
     /// rollouts): the progress records the steps it took. An episode in progress goes on in
     /// the next call; a resume drops it. SB3 draws from its seeded streams across episodes,
-    /// so SAC checkpoints only after evaluations.
+    /// so these algorithms checkpoint only after evaluations.
     fn train_until(
         &mut self,
         until: u64,
@@ -244,10 +262,10 @@ impl Algorithm for Sac {
         let until = until.min(self.budget);
         Python::attach(|py| {
             let started = Instant::now();
-            let (losses, update_s): (Vec<EpisodeLosses>, f64) = sac_module(py)?
+            let (losses, update_s): (Vec<EpisodeLosses>, f64) = sb3_module(py)?
                 .call_method1("learn", (self.model.bind(py), until.saturating_sub(progress.agent_step)))
                 .and_then(|l| l.extract())
-                .map_err(py_err(py, "SAC learn"))?;
+                .map_err(py_err(py, &format!("{} learn", label(&self.algo))))?;
             let mut handle = self.handle.borrow_mut(py);
             let env_s = std::mem::take(&mut handle.env_s);
             progress.wall.env_s += env_s;
@@ -275,20 +293,20 @@ impl Algorithm for Sac {
             // taken no step yet: it is the next one a resumed run begins (with the same seed).
             let unstarted = u64::from(handle.current.1 == 0 && handle.episodes > 0);
             progress.episodes = handle.episodes - unstarted;
-            // SB3 learns to `until` or past it: SAC checkpoints only after evaluations.
+            // SB3 learns to `until` or past it: it checkpoints only after evaluations.
             Ok(Stopped::Reached)
         })
     }
 
     fn actor(&mut self) -> Box<dyn Actor + '_> {
-        Box::new(Deterministic { model: &self.model })
+        Box::new(Deterministic { model: &self.model, algo: &self.algo })
     }
 
     fn save(&mut self, dir: &Path) -> Result<()> {
         Python::attach(|py| {
-            sac_module(py)?
+            sb3_module(py)?
                 .call_method1("save", (self.model.bind(py), path_text(dir, MODEL), path_text(dir, BUFFER)))
-                .map_err(py_err(py, "saving the SAC checkpoint"))?;
+                .map_err(py_err(py, &format!("saving the {} checkpoint", label(&self.algo))))?;
             Ok::<_, SuiteError>(())
         })?;
         let path = dir.join(COUNTED);
@@ -302,9 +320,12 @@ impl Algorithm for Sac {
     fn load(&mut self, dir: &Path, progress: &Progress) -> Result<()> {
         Python::attach(|py| {
             let (model, buffer) = (path_text(dir, MODEL), path_text(dir, BUFFER));
-            let model = sac_module(py)?
-                .call_method1("load", (&self.handle, &self.dims.0, self.dims.1, self.threads, model, buffer))
-                .map_err(py_err(py, "loading the SAC checkpoint"))?;
+            let model = sb3_module(py)?
+                .call_method1(
+                    "load",
+                    (&self.handle, &self.dims.0, self.dims.1, self.threads, &self.algo, model, buffer),
+                )
+                .map_err(py_err(py, &format!("loading the {} checkpoint", label(&self.algo))))?;
             let sb3_count = model.getattr("_n_updates").and_then(|n| n.extract()).unwrap_or(0);
             self.updates_so_far = match std::fs::read_to_string(dir.join(COUNTED)) {
                 Ok(text) => text.trim().parse().map_err(|_| SuiteError::Checkpoint {
@@ -323,7 +344,10 @@ impl Algorithm for Sac {
 
     fn reseed(&mut self, seed: i64) -> Result<()> {
         Python::attach(|py| {
-            self.model.bind(py).call_method1("set_random_seed", (seed,)).map_err(py_err(py, "seeding SAC"))?;
+            self.model
+                .bind(py)
+                .call_method1("set_random_seed", (seed,))
+                .map_err(py_err(py, &format!("seeding {}", label(&self.algo))))?;
             Ok(())
         })
     }
@@ -333,9 +357,10 @@ fn path_text(dir: &Path, name: &str) -> String {
     dir.join(name).to_string_lossy().into_owned()
 }
 
-/// SAC's deterministic policy as the evaluation protocol's actor.
+/// The model's deterministic policy as the evaluation protocol's actor.
 struct Deterministic<'a> {
     model: &'a Py<PyAny>,
+    algo: &'a str,
 }
 
 impl Actor for Deterministic<'_> {
@@ -344,10 +369,10 @@ impl Actor for Deterministic<'_> {
     fn act(&mut self, _active: &[usize], obs: &[&[f32]]) -> Result<Vec<Vec<f32>>> {
         let obs: Vec<Vec<f32>> = obs.iter().map(|o| o.to_vec()).collect();
         Python::attach(|py| {
-            sac_module(py)?
+            sb3_module(py)?
                 .call_method1("act", (self.model.bind(py), obs))
                 .and_then(|a| a.extract())
-                .map_err(py_err(py, "SAC predict"))
+                .map_err(py_err(py, &format!("{} predict", label(self.algo))))
         })
     }
 }
@@ -357,7 +382,7 @@ mod tests {
     use super::*;
     use gym::TaskId;
 
-    /// What SB3 sees through sac.py's RustEnv equals what TD-MPC's loop sees from the Rust env:
+    /// What SB3 sees through sb3.py's RustEnv equals what TD-MPC's loop sees from the Rust env:
     /// the same reset observations (same training-episode seeds) and the same transitions.
     #[test]
     fn sac_and_tdmpc_see_identical_environments() {
@@ -376,7 +401,7 @@ mod tests {
         }
 
         let seen: Vec<(Vec<f32>, f64)> = Python::attach(|py| {
-            let module = sac_module(py).unwrap();
+            let module = sb3_module(py).unwrap();
             let env = gym::make(&task, 5, None).unwrap();
             let (o, a) = (env.observation_space().flat_dim(), env.action_space().flat_dim());
             let handle = Py::new(py, EnvHandle::new(env, 5)).unwrap();
