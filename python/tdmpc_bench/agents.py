@@ -80,78 +80,124 @@ def space(description):
 
 
 class Agent:
-    """The user's agent as the Rust side holds it: flat values in, checked values out."""
+    """The user's agent as the Rust side holds it: flat values in, checked values out. In
+    training one call crosses per step (`step`: observe the transition, then act on its next
+    observation), each observation converted once; evaluation calls `act`."""
 
     def __init__(self, module, name, observation, action, seed, config):
         self.name = f"py:{module}:{name}"
         self.observation_space, self.action_space = space(observation), space(action)
+        self._discrete = isinstance(self.action_space, gym.spaces.Discrete)
+        if not self._discrete:
+            # Plain floats for the per-step bounds check (a numpy call per check costs more).
+            self._bounds = list(zip(self.action_space.low.reshape(-1).tolist(),
+                                    self.action_space.high.reshape(-1).tolist()))
         cls = load_class(module, name)
         self.agent = cls(self.observation_space, self.action_space, seed=seed, config=dict(config))
+        self._observation, self._action = None, None
+        # (method, when) of the agent's code being run, for the Rust side's message when it
+        # raises (`doing_text`); `when` is an env step in training, else words.
+        self.doing = ("__init__", "the start")
 
-    def _observation(self, values):
+    def _call(self, method, when, *args, **kwargs):
+        self.doing = (method, when)
+        return getattr(self.agent, method)(*args, **kwargs)
+
+    def doing_text(self):
+        """(method, when) in words: what the agent's code was doing when it raised."""
+        method, when = self.doing
+        return method, _when(when)
+
+    def _as_observation(self, values):
         return np.asarray(values, dtype=self.observation_space.dtype).reshape(self.observation_space.shape)
 
     def act(self, observation, explore, when):
         """The agent's action as flat floats (a Discrete index as one float), checked; `when`
-        says where in the run, for messages ("env step 1200")."""
-        action = self.agent.act(self._observation(observation), explore=explore)
-        return self._checked(action, when)
+        says where in the run, for messages: an env step, or words."""
+        return self._checked(self._call("act", when, self._as_observation(observation), explore=explore), when)[1]
+
+    def begin(self, observation, when):
+        """A training episode's first action, for the observation its reset returned."""
+        self._observation = self._as_observation(observation)
+        self._action, flat = self._checked(self._call("act", when, self._observation, explore=True), when)
+        return flat
+
+    def step(self, reward, next_observation, terminated, truncated, when, next_when):
+        """The agent observes the transition of its last action, then (unless the episode
+        ended) acts on the next observation: (its metrics, checked; the next action or None)."""
+        following = self._as_observation(next_observation)
+        metrics = self._call("observe", when, self._observation, self._action, float(reward), following,
+                             bool(terminated), bool(truncated))
+        metrics = self._numbers(metrics, when) if metrics is not None else {}
+        if terminated or truncated:
+            self._observation, self._action = None, None
+            return metrics, None
+        self._observation = following
+        self._action, flat = self._checked(self._call("act", next_when, following, explore=True), next_when)
+        return metrics, flat
 
     def _checked(self, action, when):
-        space = self.action_space
-        wrong = lambda why: UserError(  # noqa: E731
-            f"{self.name}.act returned {_shown(action)} at {when}: {why}; expected an element of {space}")
-        if isinstance(space, gym.spaces.Discrete):
+        """(the action as the env's element, as flat floats) if it is one of the action space,
+        else why not."""
+        if self._discrete:
             index = action.item() if isinstance(action, np.ndarray) and action.shape == () else action
-            if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)):
-                raise wrong("not an int")
-            action = index
-            if not 0 <= int(action) < space.n:
-                raise wrong(f"outside 0..{space.n - 1}")
-            return [float(int(action))]
-        if not isinstance(action, np.ndarray):
-            raise wrong(f"a {type(action).__name__}, not a numpy array")
-        if action.shape != space.shape:
-            raise wrong(f"shape {action.shape}, not {space.shape}")
-        if not np.issubdtype(action.dtype, np.floating):
-            raise wrong(f"dtype {action.dtype}, not a float dtype")
-        if not np.all(np.isfinite(action)):
-            raise wrong("not finite")
-        if np.any(action < space.low) or np.any(action > space.high):
-            raise wrong("out of bounds")
-        return [float(x) for x in action.reshape(-1)]
+            if isinstance(index, (int, np.integer)) and not isinstance(index, (bool, np.bool_)) \
+                    and 0 <= index < self.action_space.n:
+                return int(index), [float(index)]
+        elif type(action) is np.ndarray and action.shape == self.action_space.shape and action.dtype.kind == "f":
+            flat = action.reshape(-1).tolist()
+            if all(low <= x <= high for x, (low, high) in zip(flat, self._bounds)):  # False for NaN
+                return action, flat
+        raise self._wrong(action, when)
 
-    def observe(self, observation, action, reward, next_observation, terminated, truncated, when):
-        """The agent learns from one transition; its dict of floats (or None), checked."""
-        if isinstance(self.action_space, gym.spaces.Discrete):
-            action = int(action[0])
+    def _wrong(self, action, when):
+        """Why `action` is no element of the action space, as the error for the user."""
+        space = self.action_space
+        if self._discrete:
+            index = action.item() if isinstance(action, np.ndarray) and action.shape == () else action
+            why = "not an int" if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)) \
+                else f"outside 0..{space.n - 1}"
+        elif not isinstance(action, np.ndarray):
+            why = f"a {type(action).__name__}, not a numpy array"
+        elif action.shape != space.shape:
+            why = f"shape {action.shape}, not {space.shape}"
+        elif not np.issubdtype(action.dtype, np.floating):
+            why = f"dtype {action.dtype}, not a float dtype"
+        elif not np.all(np.isfinite(action)):
+            why = "not finite"
         else:
-            action = np.asarray(action, dtype=np.float32).reshape(self.action_space.shape)
-        metrics = self.agent.observe(self._observation(observation), action, float(reward),
-                                     self._observation(next_observation), bool(terminated), bool(truncated))
-        if metrics is None:
-            return {}
+            why = "out of bounds"
+        return UserError(f"{self.name}.act returned {_shown(action)} at {_when(when)}: {why}; expected an element of "
+                         f"{space}")
+
+    def _numbers(self, metrics, when):
+        """`observe`'s dict as str -> float, or why it is none."""
         if not isinstance(metrics, dict) or not all(isinstance(k, str) for k in metrics):
-            raise UserError(f"{self.name}.observe returned {_shown(metrics)} at {when}: expected None or "
-                            f"a dict of str -> float")
+            raise UserError(f"{self.name}.observe returned {_shown(metrics)} at {_when(when)}: expected None or a "
+                            f"dict of str -> float")
         numbers = {}
         for key, value in metrics.items():
             try:
                 number = float(value)
             except (TypeError, ValueError):
-                raise UserError(f"{self.name}.observe returned {key!r}: {_shown(value)} at {when}: "
-                                f"expected a number") from None
+                raise UserError(f"{self.name}.observe returned {key!r}: {_shown(value)} at {_when(when)}: expected "
+                                f"a number") from None
             if not math.isfinite(number):
-                raise UserError(f"{self.name}.observe returned {key!r}: {number} at {when}: expected a "
-                                f"finite number")
+                raise UserError(f"{self.name}.observe returned {key!r}: {number} at {_when(when)}: expected a finite "
+                                f"number")
             numbers[key] = number
         return numbers
 
-    def save(self, directory):
-        self.agent.save(directory)
+    def save(self, directory, when):
+        self._call("save", when, directory)
 
-    def load(self, directory):
-        self.agent.load(directory)
+    def load(self, directory, when):
+        self._call("load", when, directory)
+
+
+def _when(when):
+    """An env step (an int: training) or words, as messages say it."""
+    return f"env step {when}" if isinstance(when, int) else when
 
 
 def _shown(value):

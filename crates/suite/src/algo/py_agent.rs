@@ -140,37 +140,41 @@ impl PyAgent {
         })
     }
 
-    /// One training episode from `progress`, its train.csv row written.
+    /// One training episode from `progress`, its train.csv row written: one call into Python
+    /// per step (agents.py's `step`: observe the transition, act on the next observation).
     fn episode(&mut self, progress: &mut Progress, run: &mut RunDir) -> Result<()> {
         let repeat = self.repeat as u64;
         let started = Instant::now();
-        let (mut obs, _) = self.env.reset(protocol::train_episode_seed(self.seed, progress.episodes))?;
+        let (obs, _) = self.env.reset(protocol::train_episode_seed(self.seed, progress.episodes))?;
         progress.wall.env_s += seconds_since(started);
+        let started = Instant::now();
+        let first = progress.agent_step * repeat;
+        let mut action: Vec<f32> = self.call(|agent| agent.call_method1("begin", (obs, first))?.extract())?;
+        progress.wall.act_s += seconds_since(started);
         let (mut ret, mut length) = (0.0, 0u64);
         // key -> (sum, calls that returned it)
         let mut metrics: BTreeMap<String, (f64, u64)> = BTreeMap::new();
         loop {
-            let when = format!("env step {}", progress.agent_step * repeat);
-            let started = Instant::now();
-            let action = self.call("act", &when, |agent| agent.call_method1("act", (&obs, true, &when)), py_list)?;
-            progress.wall.act_s += seconds_since(started);
             let started = Instant::now();
             let step = self.env.step(&action)?;
             progress.wall.env_s += seconds_since(started);
+            // The env steps of this transition's action and of the next one (what messages name).
+            let (when, next_when) = (progress.agent_step * repeat, (progress.agent_step + 1) * repeat);
             progress.agent_step += 1;
             (ret, length) = (ret + step.reward, length + 1);
             let started = Instant::now();
-            let observed = (&obs, &action, step.reward, &step.obs, step.terminated, step.truncated, &when);
-            let returned: BTreeMap<String, f64> =
-                self.call("observe", &when, |agent| agent.call_method1("observe", observed), py_dict)?;
+            let transition = (step.reward, step.obs, step.terminated, step.truncated, when, next_when);
+            let (returned, next): (BTreeMap<String, f64>, Option<Vec<f32>>) =
+                self.call(|agent| agent.call_method1("step", transition)?.extract())?;
+            // The agent's learning and its next action, in one call: counted as learning.
             progress.wall.update_s += seconds_since(started);
             for (key, value) in returned {
                 let sum = metrics.entry(key).or_default();
                 *sum = (sum.0 + value, sum.1 + 1);
             }
-            obs = step.obs.clone();
-            if step.done() {
-                break;
+            match next {
+                Some(next) => action = next,
+                None => break,
             }
         }
         self.env_step = progress.agent_step * repeat;
@@ -189,28 +193,19 @@ impl PyAgent {
         Ok(())
     }
 
-    /// Call the agent's `method` (what `call` does with it), its result read by `read`; an
-    /// exception is the agent's, named with the method and `when`.
-    fn call<T>(
-        &self,
-        method: &str,
-        when: &str,
-        call: impl for<'py> FnOnce(&Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>>,
-        read: impl for<'py> FnOnce(&Bound<'py, PyAny>) -> PyResult<T>,
-    ) -> Result<T> {
+    /// Call into the agent (what `call` does with agents.py's wrapper, its result read). An
+    /// exception raised in the agent's own code is named with its method and when it ran (the
+    /// wrapper's `doing_text`), with its traceback.
+    fn call<T>(&self, call: impl for<'py> FnOnce(&Bound<'py, PyAny>) -> PyResult<T>) -> Result<T> {
         Python::attach(|py| {
-            let context = format!("{}.{method} at {when}", self.name);
-            call(self.agent.bind(py)).and_then(|out| read(&out)).map_err(py_err(py, &context))
+            let agent = self.agent.bind(py);
+            call(agent).map_err(|e| {
+                let doing: Option<(String, String)> = agent.call_method0("doing_text").and_then(|d| d.extract()).ok();
+                let (method, at) = doing.unwrap_or_else(|| ("?".into(), "?".into()));
+                SuiteError::Gym(gym::python::to_error(py, e, &format!("{}.{method} at {at}", self.name)))
+            })
         })
     }
-}
-
-fn py_list(out: &Bound<'_, PyAny>) -> PyResult<Vec<f32>> {
-    out.extract()
-}
-
-fn py_dict(out: &Bound<'_, PyAny>) -> PyResult<BTreeMap<String, f64>> {
-    out.extract()
 }
 
 impl Algorithm for PyAgent {
@@ -255,16 +250,15 @@ impl Algorithm for PyAgent {
     fn save(&mut self, dir: &Path) -> Result<()> {
         let dir = dir.join(AGENT_DIR);
         std::fs::create_dir_all(&dir).map_err(crate::run::io("creating", &dir))?;
-        let when = format!("env step {}", self.env_step);
         let path = dir.to_string_lossy().into_owned();
-        self.call("save", &when, |agent| agent.call_method1("save", (&path,)), |_| Ok(()))
+        self.call(|agent| agent.call_method1("save", (&path, self.env_step)).map(drop))
     }
 
     fn load(&mut self, dir: &Path, progress: &Progress) -> Result<()> {
         self.env_step = progress.agent_step * self.repeat as u64;
         let when = format!("the resume from env step {}", self.env_step);
         let path = dir.join(AGENT_DIR).to_string_lossy().into_owned();
-        self.call("load", &when, |agent| agent.call_method1("load", (&path,)), |_| Ok(()))
+        self.call(|agent| agent.call_method1("load", (&path, &when)).map(drop))
     }
 
     /// The agent's random streams are its own (docs/agents.md): nothing to reseed.
@@ -287,9 +281,7 @@ impl Actor for Evaluating<'_> {
     fn act(&mut self, _active: &[usize], obs: &[&[f32]]) -> Result<Vec<Vec<f32>>> {
         let when = &self.when;
         obs.iter()
-            .map(|o| {
-                self.agent.call("act", when, |agent| agent.call_method1("act", (o.to_vec(), false, when)), py_list)
-            })
+            .map(|o| self.agent.call(|agent| agent.call_method1("act", (o.to_vec(), false, when))?.extract()))
             .collect()
     }
 }
