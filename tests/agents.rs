@@ -175,6 +175,29 @@ sigma = 0.3
     );
 }
 
+/// A user's agent on a benchmark task is reported beside every published curve of that task
+/// (TD-MPC, TD-MPC2, SAC and DreamerV3's), as TD-MPC is beside its own.
+#[test]
+fn a_python_agent_is_reported_beside_the_published_curves_of_its_task() {
+    let dir = tempdir("agents", "published");
+    let run = dir.join("runs/random");
+    let mut command = bench();
+    command.args(["train", "--algo", "py:random_agent:Random", "--task", "dmc:cartpole-swingup", "--env-steps"]);
+    let out =
+        command.args(["1000", "--eval-every", "1000", "--eval-episodes", "1", "--out"]).arg(&run).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let report = dir.join("report");
+    let out = bench()
+        .arg("report")
+        .arg(dir.join("runs"))
+        .args(["--reference", "published", "--reps", "50", "--out"])
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(!text(&out).contains("no published curve"), "the task's published curves are drawn: {}", text(&out));
+}
+
 /// Any SB3 algorithm by name, on the SAC baseline's loop; one that cannot act in the task's
 /// action space, an unknown name and the arguments the suite sets are refused before anything
 /// is written.

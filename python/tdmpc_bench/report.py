@@ -26,6 +26,8 @@ warnings.filterwarnings("ignore", message="random_state is deprecated", category
 # One colour per algorithm, the same in every figure.
 # SAC runs are named by their protocol (sac:<protocol>, crates/suite/src/report.rs).
 # TD-MPC2 is only ever a published curve (drawn beside TD-MPC).
+# Algorithms of the user's (docs/agents.md): every published curve of a task is drawn beside them.
+USERS_OWN = {"py", "sb3"}
 # TD-MPC runs of the loop before the reference's are tdmpc:old-loop.
 COLOURS = {"tdmpc": "#1f77b4", "tdmpc:old-loop": "#17becf", "sac": "#ff7f0e", "sac:tdmpc-paper": "#ff7f0e",
            "sac:tdmpc2-paper": "#d62728", "sac:sb3": "#8c564b", "tdmpc2": "#2ca02c"}
@@ -312,11 +314,12 @@ def _figures(runs, per_task, across, improvement, published, reps, seed, out):
 
 def _published_for(published, runs, suite, task):
     """(line style, entry) of the published curves of `task` drawn beside an algorithm the
-    suite ran on it, in index order: dashed for an algorithm's first source, then dotted."""
+    suite ran on it (every one of them beside a user's own, py: or sb3:), in index order:
+    dashed for an algorithm's first source, then dotted."""
     bases = {_base(a) for s, t, a in runs if (s, t) == (suite, task)}
     drawn, sources = [], defaultdict(int)
     for entry in published.get(task, []):
-        if entry["beside"] in bases:
+        if entry["beside"] in bases or bases & USERS_OWN:
             drawn.append((PUBLISHED_STYLES[sources[entry["algo"]] % len(PUBLISHED_STYLES)], entry))
             sources[entry["algo"]] += 1
     return drawn

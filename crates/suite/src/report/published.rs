@@ -171,8 +171,10 @@ fn from_index(dir: &Path, index: &Path, runs: &[RunKey]) -> Result<Vec<Curve>> {
     let mut curves = Vec::new();
     for row in rows {
         let beside = drawn_beside(&row.algo);
-        // Our SAC runs are `sac:<protocol>`: published SAC goes beside each of them.
-        if !runs.iter().any(|k| k.task == row.task && base_algo(&k.algo) == beside) {
+        // Our SAC runs are `sac:<protocol>`: published SAC goes beside each of them; every
+        // published curve of a task goes beside a user's own algorithm (py:, sb3:) on it.
+        let drawn = |k: &RunKey| base_algo(&k.algo) == beside || USERS_OWN.contains(&base_algo(&k.algo));
+        if !runs.iter().any(|k| k.task == row.task && drawn(k)) {
             continue;
         }
         if row.step_unit != "env_steps" {
@@ -217,6 +219,9 @@ fn drawn_beside(published: &str) -> &str {
         algo => algo,
     }
 }
+
+/// The algorithms of the user's (docs/agents.md), by their names' prefix.
+const USERS_OWN: [&str; 2] = ["py", "sb3"];
 
 /// The algorithm of a report key, without its protocol (`sac:sb3` -> `sac`).
 pub fn base_algo(algo: &str) -> &str {
