@@ -16,8 +16,10 @@ pub fn status(suite: &Suite) -> Result<String> {
     let cells = suite.cells();
     let submitted = slurm::cell_tasks(&slurm::slurm_dir(suite), &cells)?;
     let slurm_column = !submitted.tasks.is_empty();
+    // As wide as the longest algorithm name (a user's py:<module>:<Class> can be long).
+    let algo_width = cells.iter().map(|c| c.algo.name().len()).max().unwrap_or(0).max(6);
     let mut text = format!(
-        "{:>4}  {:<32} {:<6} {:>4}  {:<8} {:>15}  {}{}\n",
+        "{:>4}  {:<32} {:<algo_width$} {:>4}  {:<8} {:>15}  {}{}\n",
         "cell",
         "task",
         "algo",
@@ -68,7 +70,7 @@ pub fn status(suite: &Suite) -> Result<String> {
             failed_tasks.push((cell.index, task));
         }
         let line = format!(
-            "{:>4}  {:<32} {:<6} {:>4}  {:<8} {:>15}  {slurm}{last}",
+            "{:>4}  {:<32} {:<algo_width$} {:>4}  {:<8} {:>15}  {slurm}{last}",
             cell.index,
             cell.task.to_string(),
             cell.algo.name(),
