@@ -30,7 +30,7 @@ warnings.filterwarnings("ignore", message="random_state is deprecated", category
 USERS_OWN = {"py", "sb3"}
 # TD-MPC runs of the loop before the reference's are tdmpc:old-loop.
 COLOURS = {"tdmpc": "#1f77b4", "tdmpc:old-loop": "#17becf", "sac": "#ff7f0e", "sac:tdmpc-paper": "#ff7f0e",
-           "sac:tdmpc2-paper": "#d62728", "sac:sb3": "#8c564b", "tdmpc2": "#2ca02c"}
+           "sac:tdmpc2-paper": "#d62728", "sac:sb3": "#8c564b", "tdmpc2": "#2ca02c", "dreamerv3": "#7f7f7f"}
 LABELS = {"tdmpc": "TD-MPC (ours)", "tdmpc:old-loop": "TD-MPC (ours, the loop before the reference's)",
           "sac": "SAC (SB3)", "sac:tdmpc-paper": "SAC (SB3, TD-MPC paper's protocol)",
           "sac:tdmpc2-paper": "SAC (SB3, TD-MPC2 paper's protocol)", "sac:sb3": "SAC (SB3 defaults)"}
@@ -52,8 +52,16 @@ def _ordered(algos):
     return sorted(algos, key=lambda a: (a != "tdmpc", a))
 
 
+# Colours of the other algorithms (a user's py: and sb3: ones), given in the order they are
+# first drawn (the report draws in sorted order, so a report's colours do not change between runs).
+OTHER_COLOURS = ("#9467bd", "#e377c2", "#bcbd22", "#7b4173", "#637939", "#843c39", "#3182bd", "#e6550d")
+_others = {}
+
+
 def _colour(algo):
-    return COLOURS.get(algo, COLOURS.get(_base(algo), "#7f7f7f"))
+    if algo in COLOURS or _base(algo) in COLOURS:
+        return COLOURS.get(algo, COLOURS.get(_base(algo)))
+    return _others.setdefault(algo, OTHER_COLOURS[len(_others) % len(OTHER_COLOURS)])
 
 
 def _base(algo):
