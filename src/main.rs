@@ -104,7 +104,8 @@ enum Command {
         /// from images: dmc:cartpole-swingup@pixels (options: README "Task ids").
         #[arg(long)]
         task: String,
-        /// The algorithm: tdmpc, sac, or your own agent py:<module>:<Class> (docs/agents.md).
+        /// The algorithm: tdmpc, sac, a stable-baselines3 algorithm sb3:<Name> (e.g. sb3:TD3), or your
+        /// own agent py:<module>:<Class> (docs/agents.md).
         #[arg(long, default_value = "tdmpc")]
         algo: String,
         #[arg(long, default_value_t = 1)]

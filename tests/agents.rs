@@ -158,6 +158,25 @@ sigma = 0.3
     let status = bench().arg("status").arg(&suite).output().unwrap();
     assert_eq!(text(&status).matches(" done ").count(), 4, "{}", text(&status));
 
+    // A suite's mistakes about a user's algorithm are shown where they are written: a table
+    // of one that no cell runs (a typo of its name), a class that is not there (at `algos`).
+    let good = std::fs::read_to_string(&suite).unwrap();
+    for (wrong, expected) in [
+        (
+            good.replace(r#"[algo."sb3:PPO"]"#, r#"[algo."sb3:PP0"]"#),
+            "mine-typo.toml:19:7: overrides for sb3:PP0, which is not in algos",
+        ),
+        (
+            good.replace(LEARNER, "py:random_search:RandomSerch"),
+            "mine-typo.toml:3:41: py:random_search:RandomSerch on gym:myenvs:MyLine-v0: py:random_search:RandomSerch: random_search has no class 'RandomSerch'",
+        ),
+    ] {
+        let typo = dir.join("mine-typo.toml");
+        std::fs::write(&typo, &wrong).unwrap();
+        let out = bench().arg("status").arg(&typo).output().unwrap();
+        assert!(!out.status.success() && text(&out).contains(expected), "expected {expected:?} in: {}", text(&out));
+    }
+
     let report = dir.join("report");
     let out = bench().arg("report").arg(dir.join("runs")).arg("--out").arg(&report).output().unwrap();
     assert!(out.status.success(), "{}", text(&out));
@@ -231,12 +250,17 @@ fn sb3_algorithms_by_name_are_checked_before_anything_is_written() {
 #[test]
 fn bad_agents_fail_with_what_was_wrong() {
     let dir = tempdir("agents", "bad");
-    let cases: [(&str, &str, bool); 12] = [
+    let cases: [(&str, &str, bool); 13] = [
         ("py:nosuchmodule:Agent", "py:nosuchmodule:Agent: importing 'nosuchmodule' failed: ModuleNotFoundError", false),
         ("py:myagents:Nope", "myagents has no class 'Nope' (its classes: ", false),
         (
             "py:myagents:NoObserve",
             "py:myagents:NoObserve has no method observe: an agent implements act, observe",
+            false,
+        ),
+        (
+            "py:myagents:NoExplore",
+            "py:myagents:NoExplore.act(self, observation) cannot be called as the suite calls it (got an unexpected keyword argument 'explore'): expected act(self, observation, *, explore)",
             false,
         ),
         ("py:my-agents:X", "unknown algorithm \"py:my-agents:X\": <module> is a dotted Python module name", false),
@@ -279,7 +303,13 @@ fn bad_agents_fail_with_what_was_wrong() {
         assert_eq!(said.contains("Traceback"), traceback, "{algo}: a traceback only for the agent's own code: {said}");
     }
     // Refused before the run began: nothing left behind.
-    for algo in ["py:nosuchmodule:Agent", "py:myagents:Nope", "py:myagents:NoObserve", "py:my-agents:X"] {
+    for algo in [
+        "py:nosuchmodule:Agent",
+        "py:myagents:Nope",
+        "py:myagents:NoObserve",
+        "py:myagents:NoExplore",
+        "py:my-agents:X",
+    ] {
         assert!(!dir.join(algo.replace(':', "-")).exists(), "{algo} left its --out");
     }
     let save = train("py:myagents:RaisesInSave", &dir.join("save"), (200, 100), &[]).output().unwrap();

@@ -117,7 +117,10 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
         (train(&["--set", "std_schedule=0.5,0.1"]), "start,end,duration"),
         (train(&["--set", "precision=fp16"]), "fp32, bf16 or auto"),
         (train(&["--set", "noequals"]), "is not KEY=VALUE"),
-        (train(&["--algo", "ppo"]), "unknown algorithm \"ppo\": use tdmpc, sac or py:<module>:<Class>"),
+        (
+            train(&["--algo", "ppo"]),
+            "unknown algorithm \"ppo\": use tdmpc, sac, sb3:<Name> (a stable-baselines3 algorithm) or py:<module>:<Class>",
+        ),
         (train(&["--video", "--video-size", "64"]), "WIDTHxHEIGHT"),
         (train(&["--video", "--video-size", "65x64"]), "even sizes"),
         (train(&["--video", "--video-fps", "0"]), "1 to 240"),

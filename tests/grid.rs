@@ -121,7 +121,7 @@ fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
     // status shows what grid would refuse: those cells are stale, not done.
     let status = text(&run(&["status"], &suite));
     assert_eq!((status.matches(" stale ").count(), status.matches(" done ").count()), (2, 2), "{status}");
-    assert!(status.contains("its config changed since it ran: grid --force"), "{status}");
+    assert!(status.contains("changed since it ran: grid --force discards its results"), "{status}");
     let forced = run(&["grid", "--force"], &suite);
     assert!(forced.status.success(), "{}", text(&forced));
     assert!(text(&forced).contains("2 already done, 2 to run"), "{}", text(&forced));

@@ -88,6 +88,12 @@ fn a_run_says_what_its_settings_will_do() {
         assert!(said.contains(&format!("note: {expected}")), "{expected:?} in: {said}");
     }
     assert_eq!(notes.len(), 4, "{notes:?}");
+    // What it cost: CPU time by getrusage, within what its wall time on these cores allows.
+    let cost = &manifest["cost"];
+    let (cpu, wall) = (cost["cpu_s"].as_f64().unwrap(), cost["wall_s"].as_f64().unwrap());
+    assert!(cpu > 0.05 * wall && cpu <= wall * cores as f64 + 0.5, "cpu {cpu} s, wall {wall} s on {cores} cores");
+    assert!(cost["peak_rss_mib"].as_f64().unwrap() > 50.0, "{cost}");
+    assert_eq!(cost["machine"]["cores"], cores);
 }
 
 #[test]

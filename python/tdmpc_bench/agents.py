@@ -11,6 +11,7 @@ keeps its traceback (it is the user's code).
 
 import hashlib
 import importlib
+import inspect
 import math
 import sys
 from importlib.metadata import PackageNotFoundError, version
@@ -20,6 +21,22 @@ import numpy as np
 
 # What an agent must have besides its constructor (docs/agents.md).
 REQUIRED = ("act", "observe", "save", "load")
+# How the suite calls each method (positional and keyword arguments, placeholders), checked
+# against the class's signatures before the run starts, and as docs/agents.md writes them.
+CALLS = {
+    "__init__": ((None, None), {"seed": 0, "config": {}}),
+    "act": ((None,), {"explore": True}),
+    "observe": ((None,) * 6, {}),
+    "save": (("dir",), {}),
+    "load": (("dir",), {}),
+}
+SIGNATURES = {
+    "__init__": "(self, observation_space, action_space, *, seed, config)",
+    "act": "(self, observation, *, explore)",
+    "observe": "(self, observation, action, reward, next_observation, terminated, truncated)",
+    "save": "(self, directory)",
+    "load": "(self, directory)",
+}
 # The packages whose versions every manifest of a py: run records, besides the module's own.
 PACKAGES = ("numpy", "torch", "gymnasium", "jax", "stable_baselines3")
 
@@ -44,6 +61,16 @@ def load_class(module, name):
     if missing:
         raise UserError(f"py:{module}:{name} has no method {', '.join(missing)}: an agent implements act, observe, "
                         f"save and load (docs/agents.md)")
+    for method, (args, kwargs) in CALLS.items():
+        try:
+            signature = inspect.signature(getattr(cls, method))
+        except (TypeError, ValueError):
+            continue  # a builtin or C method: called as it is
+        try:
+            signature.bind(None, *args, **kwargs)  # None for self
+        except TypeError as e:
+            raise UserError(f"py:{module}:{name}.{method}{signature} cannot be called as the suite calls it ({e}): "
+                            f"expected {method}{SIGNATURES[method]} (docs/agents.md)") from None
     return cls
 
 

@@ -149,6 +149,7 @@ fn save_checkpoint(
     let started = Instant::now();
     // This checkpoint's own time reaches the next one's counters, as it reaches wall_s.
     progress.wall_s = run.wall_s();
+    progress.cost = run.cost();
     signals::checkpoint(progress.agent_step * repeat, || checkpoints.save(progress, |dir| algo.save(dir)))?;
     progress.wall.checkpoint_s += seconds_since(started);
     Ok(())

@@ -26,10 +26,11 @@ pub fn for_run(
     }
     let episode = sections.get("task_protocol").and_then(|p| p["episode_env_steps"].as_u64());
     if let Some(episode) = episode.filter(|&e| timing == EvaluationTiming::AfterEpisode && args.eval_every < e) {
+        let why = if args.algo == Algo::Tdmpc { ", as its reference does" } else { "" };
         notes.push(format!(
             "eval_every {} is shorter than an episode ({episode} env steps): {} evaluates after the training episode in \
-             which each evaluation step falls, as its reference does, so steps of the curve that fall in one episode \
-             share one evaluation (the first of them is its row)",
+             which each evaluation step falls{why}, so steps of the curve that fall in one episode share one evaluation \
+             (the first of them is its row)",
             args.eval_every,
             args.algo.name()
         ));

@@ -35,7 +35,7 @@ pub fn status(suite: &Suite) -> Result<String> {
         let (steps, last) = match &state {
             CellState::Stale => (
                 run::latest_env_step(&cell.dir).unwrap_or(0),
-                "its config changed since it ran: grid --force discards its results and runs it again".to_string(),
+                "its config (a py: agent's module included) changed since it ran: grid --force discards its results and runs it again".to_string(),
             ),
             CellState::Done { final_return, final_success } => {
                 let score = match (final_success, final_return) {

@@ -78,6 +78,8 @@ pub struct Suite {
     pub checkpoint_every: Duration,
     /// (task, algo) -> overrides in order.
     overrides: BTreeMap<(String, Algo), Vec<Override>>,
+    /// Where each algorithm is named in `algos` ("file:line:column").
+    algo_at: BTreeMap<Algo, String>,
 }
 
 /// One cell of a suite.
@@ -171,6 +173,11 @@ impl Suite {
         let mut algo_overrides: BTreeMap<Algo, Vec<Override>> = BTreeMap::new();
         for (name, table) in &file.algo {
             let algo = Algo::parse(name.get_ref()).map_err(|e| bad(name.span(), e.to_string()))?;
+            // A table of the user's own algorithm that no cell runs is most likely a typo of
+            // its name (a built-in's table may be kept for later).
+            if matches!(algo, Algo::Py { .. } | Algo::Sb3(_)) && !algos.contains(&algo) {
+                return Err(bad(name.span(), format!("overrides for {}, which is not in algos", algo.name())));
+            }
             algo_overrides.insert(algo, pairs(table));
         }
         let mut overrides = BTreeMap::new();
@@ -209,7 +216,9 @@ impl Suite {
             Some(minutes) => checkpoint_every(minutes).map_err(|e| whole(e.to_string()))?,
             None => CHECKPOINT_EVERY,
         };
+        let algo_at = algos.iter().zip(&file.algos).map(|(a, named)| (a.clone(), at(named.span()))).collect();
         Ok(Suite {
+            algo_at,
             name: file.name.into_inner(),
             path: path.to_path_buf(),
             tasks,
@@ -267,14 +276,19 @@ impl Suite {
         task.validate().map_err(|e| SuiteError::Suite { at: self.path.display().to_string(), message: e.to_string() })
     }
 
-    /// The cell's overrides as a whole; where they are refused, the error is shown at the line
-    /// of the first override that is refused on its own, else (keys checked against each
-    /// other) at every line they came from.
+    /// The cell's algorithm and overrides as a whole. Where they are refused, the error is
+    /// shown at the algorithm's entry in `algos` if it is refused without any override (a
+    /// module that does not import, say), else at the line of the first override refused on
+    /// its own, else (keys checked against each other) at every line they came from.
     fn validate_overrides(&self, cell: &Cell) -> Result<()> {
         let mut args = cell.train_args(self, 1);
         let Err(whole) = algo::config(&args) else { return Ok(()) };
-        let config_keys: Vec<&Override> = cell.overrides.iter().filter(|o| o.key != DEVICE).collect();
         let all = std::mem::take(&mut args.overrides);
+        if let Err(error) = algo::config(&args) {
+            let at = self.algo_at.get(&cell.algo).cloned().unwrap_or_else(|| self.path.display().to_string());
+            return Err(SuiteError::Suite { at, message: format!("{} on {}: {error}", cell.algo.name(), cell.task) });
+        }
+        let config_keys: Vec<&Override> = cell.overrides.iter().filter(|o| o.key != DEVICE).collect();
         let alone = config_keys.iter().zip(&all).find_map(|(o, pair)| {
             args.overrides = vec![pair.clone()];
             algo::config(&args).err().map(|e| (vec![*o], e))
@@ -379,7 +393,7 @@ horizon = 2
             Suite::load(&write("unknown-key", &GOOD.replace("env_steps", "env_stepz"))).unwrap_err().to_string();
         assert!(unknown.contains("line 6") && unknown.contains("env_stepz"), "{unknown}");
         let algo = Suite::load(&write("bad-algo", &GOOD.replace(r#""sac"]"#, r#""sacc"]"#))).unwrap_err().to_string();
-        assert!(algo.contains(":4:") && algo.contains("sacc") && algo.contains("tdmpc, sac or py:"), "{algo}");
+        assert!(algo.contains(":4:") && algo.contains("sacc") && algo.contains("tdmpc, sac, sb3:<Name>"), "{algo}");
         let task =
             Suite::load(&write("bad-task", &GOOD.replace("dmc:cartpole", "dmx:cartpole"))).unwrap_err().to_string();
         assert!(task.contains(":3:") && task.contains("dmx"), "{task}");

@@ -30,6 +30,9 @@ pub struct Progress {
     /// Those seconds by phase (absent from checkpoints written before it existed).
     #[serde(default)]
     pub wall: WallBreakdown,
+    /// The CPU time and peak memory the run had taken (zeros in checkpoints from before it).
+    #[serde(default)]
+    pub cost: super::CostSoFar,
     /// Where a checkpoint interrupted the updates after the last training episode (TD-MPC's
     /// seeding ends with seed_steps updates at once: hours of a pixel run on some CPUs), the
     /// updates done; None once they are all done, as at every evaluation.

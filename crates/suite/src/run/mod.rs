@@ -7,6 +7,7 @@
 //! so that a machine that loses power resumes from the last checkpoint, not from nothing.
 
 mod checkpoint;
+mod cost;
 mod lock;
 mod manifest;
 mod rows;
@@ -17,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 pub use checkpoint::{Checkpoints, Progress};
+pub use cost::CostSoFar;
 pub use lock::Lock;
 pub use manifest::{Identity, Manifest};
 pub use rows::{CsvLog, EvalRow, Row, RunKey, TrainRow, read, read_first};
@@ -149,6 +151,8 @@ pub struct RunDir {
     train: CsvLog<TrainRow>,
     /// Wall-clock seconds before this process took the run over (from the checkpoint).
     wall_before: f64,
+    /// CPU time and peak memory of the processes before this one (from the checkpoint).
+    cost_before: CostSoFar,
     started: Instant,
 }
 
@@ -163,8 +167,8 @@ impl RunDir {
         })?;
         let eval = CsvLog::open(&path.join(EVAL_CSV), progress.map(|p| p.eval_rows))?;
         let train = CsvLog::open(&path.join(TRAIN_CSV), progress.map(|p| p.train_rows))?;
-        let wall_before = progress.map_or(0.0, |p| p.wall_s);
-        Ok(RunDir { path: path.to_path_buf(), key, eval, train, wall_before, started: Instant::now() })
+        let (wall_before, cost_before) = progress.map_or((0.0, CostSoFar::default()), |p| (p.wall_s, p.cost));
+        Ok(RunDir { path: path.to_path_buf(), key, eval, train, wall_before, cost_before, started: Instant::now() })
     }
 
     pub fn key(&self) -> &RunKey {
@@ -179,6 +183,11 @@ impl RunDir {
     /// Wall-clock seconds the run has taken so far, over all the processes that ran it.
     pub fn wall_s(&self) -> f64 {
         self.wall_before + self.started.elapsed().as_secs_f64()
+    }
+
+    /// CPU time and peak memory so far, over all the processes that ran the run.
+    pub fn cost(&self) -> CostSoFar {
+        CostSoFar::now(self.cost_before)
     }
 
     /// Data rows of (eval.csv, train.csv), on disk: a checkpoint counts them.
@@ -207,11 +216,13 @@ impl RunDir {
         self.train.append(row)
     }
 
-    /// Record the end and the wall time by phase in the manifest, then mark the run done.
+    /// Record the end, the wall time by phase and the cost in the manifest, then mark the run done.
     pub fn finish(&self, manifest: &mut Manifest, wall: &WallBreakdown) -> Result<()> {
         manifest.finished_unix_s = Some(unix_seconds());
         manifest.wall_s = Some(self.wall_s());
         manifest.sections.insert("wall_breakdown_s".into(), wall.to_json(self.wall_s()));
+        let cost = cost::to_json(self.cost(), self.wall_s(), manifest.threads, &manifest.device);
+        manifest.sections.insert("cost".into(), cost);
         manifest.write(&self.path)?;
         write_atomic(&self.path.join(DONE), b"")
     }

@@ -325,7 +325,11 @@ mod tests {
         let text = String::from_utf8(writer.into_inner().unwrap()).unwrap();
         let mut lines = text.lines();
         assert_eq!(lines.next(), Some(TrainRow::HEADER), "the header is the struct's fields");
-        assert_eq!(lines.next(), Some("2,s,t,sac,1,0,0,0,0,0,0,,,0.5,,,2.000"));
+        assert_eq!(
+            lines.next(),
+            Some("2,s,t,sac,1,0,0,0,0,0,0,,,0.5,,,,2.000"),
+            "metrics empty, as for every built-in"
+        );
     }
 
     #[test]
