@@ -217,12 +217,14 @@ fn a_python_agent_is_reported_beside_the_published_curves_of_its_task() {
     assert!(!text(&out).contains("no published curve"), "the task's published curves are drawn: {}", text(&out));
 }
 
-/// Any SB3 algorithm by name, on the SAC baseline's loop; one that cannot act in the task's
-/// action space, an unknown name and the arguments the suite sets are refused before anything
-/// is written.
+/// Any SB3 algorithm by name, sb3-contrib's too, on the SAC baseline's loop; one that cannot act
+/// in the task's action space, an unknown name and the arguments the suite sets are refused
+/// before anything is written.
 #[test]
 fn sb3_algorithms_by_name_are_checked_before_anything_is_written() {
     let dir = tempdir("agents", "sb3");
+    let tqc = train("sb3:TQC", &dir.join("tqc"), (100, 100), &["--set", "learning_starts=50"]).output().unwrap();
+    assert!(tqc.status.success(), "sb3-contrib's TQC: {}", text(&tqc));
     for (algo, extra, expected) in [
         ("sb3:DQN", &[][..], "sb3:DQN cannot act in this task's action space Box(-1.0, 1.0, (1,), float32)"),
         (

@@ -240,8 +240,14 @@ fn count(outcomes: &[Outcome], rule: impl Fn(&Outcome) -> bool) -> usize {
     outcomes.iter().filter(|o| rule(o)).count()
 }
 
+/// The tests of this file one at a time: two threads that make Meta-World envs at once (each
+/// compiling MuJoCo models, with the GIL released) crashed the test process once in a
+/// `make test` (SIGSEGV), never one alone; the suite itself makes its envs from one thread.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn scripted_policies_succeed_through_our_wrapper_as_in_plain_metaworld() -> TestResult {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     python::init(None).unwrap();
     let mut failures = Vec::new();
     let mut table = vec![format!(
@@ -334,6 +340,7 @@ fn scripted_policies_succeed_through_our_wrapper_as_in_plain_metaworld() -> Test
 /// TD-MPC2 repository's envs/metaworld.py moves corner2 to (0.75, 0.075, 0.7).
 #[test]
 fn meta_world_renders_from_the_published_runs_camera() -> TestResult {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     python::init(None).unwrap();
     let task: TaskId = "mw:reach-v3".parse().unwrap();
     let _env = gym::make(&task, SEED, Some(REPEAT)).unwrap(); // loads tdmpc_bench.envs
