@@ -100,7 +100,7 @@ fn bad_inputs_fail_with_what_was_wrong_and_change_nothing() {
             ["train", "--task", "gym:Pendulum-v1", "--out", &out, "--env-steps", "100000000000"]
                 .map(String::from)
                 .to_vec(),
-            "is not in 1..=10000000000",
+            "is not in 0..=10000000000",
         ),
         (train(&["--eval-episodes", "100000"]), "100000 is not in 1..=1000"),
         (train(&["--set", "horizon=1000"]), "horizon=1000: expected a whole number in 1..=100"),
