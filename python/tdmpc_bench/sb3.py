@@ -216,7 +216,8 @@ def parse_overrides(pairs, algo="sac"):
     kwargs = {}
     for key, text in pairs:
         if key in SET_BY_THE_SUITE:
-            raise UserError(f"{label} {key}: set by the suite, not by --set or a suite's [algo.\"{algo}\"] table: "
+            table = f"[algo.{algo}]" if algo.isidentifier() else f'[algo."{algo}"]'  # as TOML needs it
+            raise UserError(f"{label} {key}: set by the suite, not by --set or a suite's {table} table: "
                             f"{SET_BY_THE_SUITE[key]}")
         if key not in known:
             near = difflib.get_close_matches(key, sorted(known), n=3)
