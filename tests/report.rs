@@ -388,3 +388,42 @@ fn reports_say_what_their_reader_should_know() {
     assert!(!out.status.success() && text(&out).contains("is a file: the report's --out must be a directory"));
     assert_eq!(std::fs::read_to_string(&file).unwrap(), "mine");
 }
+
+/// costs.csv and summary.md's cost section: each run's wall hours, CPU core-hours and peak
+/// memory from its manifest's `cost`, their mean and std per cell, unknown (not zero) for a
+/// manifest from before the field, and the report's total.
+#[test]
+fn costs_come_from_the_manifests_and_unknown_stays_unknown() {
+    let dir = tempdir("report", "costs");
+    let runs = dir.join("runs");
+    for (seed, cost) in [(1, Some((3600.0, 7200.0, 500.0))), (2, Some((5400.0, 10800.0, 700.0))), (3, None)] {
+        write_run(&runs, "gym:Pendulum-v1", "tdmpc", seed, &[0, 1000], &[-1000.0, -200.0]);
+        let mut manifest = committed_manifest("baselines/smoke/gym-Pendulum-v1/tdmpc/seed_1");
+        manifest["seed"] = seed.into();
+        manifest["wall_s"] = serde_json::Value::Null;
+        if let Some((wall, cpu, rss)) = cost {
+            manifest["cost"] = serde_json::json!({"wall_s": wall, "cpu_s": cpu, "peak_rss_mib": rss});
+        }
+        let run = runs.join("gym-Pendulum-v1/tdmpc").join(format!("seed_{seed}"));
+        std::fs::write(run.join("manifest.json"), manifest.to_string()).unwrap();
+    }
+    let report = dir.join("report");
+    let out = bench(&["report", runs.to_str().unwrap(), "--out", report.to_str().unwrap(), "--reps", "50"]);
+    assert!(out.status.success(), "{}", text(&out));
+    let rows = table(&report.join("costs.csv"));
+    let run = |seed: &str| rows.iter().find(|r| r["kind"] == "run" && r["seed"] == seed).unwrap();
+    assert_eq!((number(run("1"), "wall_hours"), number(run("1"), "cpu_core_hours")), (1.0, 2.0));
+    assert_eq!((run("3")["cpu_core_hours"].as_str(), run("3")["cpu_core_hours_runs"].as_str()), ("", "0"), "unknown");
+    let cell = rows.iter().find(|r| r["kind"] == "cell").unwrap();
+    assert_eq!(
+        (number(cell, "cpu_core_hours"), number(cell, "peak_rss_mib")),
+        (2.5, 600.0),
+        "the mean of the two known"
+    );
+    let std = std::f64::consts::FRAC_1_SQRT_2; // of 2 and 3 core-hours
+    assert!((number(cell, "cpu_core_hours_std") - std).abs() < 1e-5, "{cell:?}");
+    assert_eq!((cell["runs"].as_str(), cell["cpu_core_hours_runs"].as_str()), ("3", "2"));
+    let summary = std::fs::read_to_string(report.join("summary.md")).unwrap();
+    assert!(summary.contains("| synthetic | gym:Pendulum-v1 | tdmpc | 3 | 1.25 ± 0.35 (2 of 3) | 2.50 ± 0.71 (2 of 3) | 600 ± 141 (2 of 3) |"), "{summary}");
+    assert!(summary.contains("Total: 5.00 CPU core-hours over the 2 of 3 runs that record it."), "{summary}");
+}

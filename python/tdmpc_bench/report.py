@@ -123,9 +123,12 @@ def _fmt(x, digits=1):
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
-def build(records, out, reps, seed, at_steps, published, notes):
-    """Write aggregate.csv, aggregate_tasks.csv, summary.md and the figures into `out`;
-    `notes` (what the reader should know of these runs) head summary.md.
+def build(records, out, reps, seed, at_steps, published, notes, costs):
+    """Write aggregate.csv, aggregate_tasks.csv, costs.csv, summary.md and the figures into
+    `out`; `notes` (what the reader should know of these runs) head summary.md.
+
+    costs: [(suite, task, algo, seed, wall_s, cpu_s, peak_rss_mib)] of every run, None where
+    its manifest records no such cost.
 
     published: {task: [{"algo", "beside", "source", "made_with", and "curve": {step: {seed: value}}
     or "table": {step: (mean, std, runs)}}]} from --reference, possibly empty; each is drawn
@@ -195,10 +198,62 @@ def build(records, out, reps, seed, at_steps, published, notes):
     if across:
         written.append(_write_csv(os.path.join(out, "aggregate_tasks.csv"), across))
 
+    cost_rows = _cost_rows(costs)
+    written.append(_write_csv(os.path.join(out, "costs.csv"), cost_rows))
     improvement = _probability_of_improvement(runs, reps, seed)
     written += _figures(runs, per_task, across, improvement, published, reps, seed, out)
-    written.append(_summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out, notes))
+    written.append(_summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out, notes,
+                            cost_rows))
     return written
+
+
+# costs.csv's measures: (column, the run's value from (wall_s, cpu_s, peak_rss_mib)).
+COSTS = (("wall_hours", lambda w, c, r: None if w is None else w / 3600),
+         ("cpu_core_hours", lambda w, c, r: None if c is None else c / 3600),
+         ("peak_rss_mib", lambda w, c, r: r))
+
+
+def _cost_rows(costs):
+    """One row per run (kind run) and one per suite x task x algorithm (kind cell: the mean and
+    std of each measure over the runs that record it, and how many do); unknown is empty."""
+    rows, cells = [], defaultdict(list)
+    for suite, task, algo, seed, wall, cpu, rss in sorted(costs):
+        values = {name: f(wall, cpu, rss) for name, f in COSTS}
+        rows.append({"kind": "run", "suite": suite, "task": task, "algo": algo, "seed": seed, "runs": 1,
+                     **{name: ("" if v is None else v) for name, v in values.items()},
+                     **{f"{name}_std": "" for name, _ in COSTS},
+                     **{f"{name}_runs": int(v is not None) for name, v in values.items()}})
+        cells[(suite, task, algo)].append(values)
+    for (suite, task, algo), runs in sorted(cells.items()):
+        row = {"kind": "cell", "suite": suite, "task": task, "algo": algo, "seed": "", "runs": len(runs)}
+        for name, _ in COSTS:
+            known = [r[name] for r in runs if r[name] is not None]
+            row[name] = float(np.mean(known)) if known else ""
+            row[f"{name}_std"] = float(np.std(known, ddof=1)) if len(known) > 1 else ""
+            row[f"{name}_runs"] = len(known)
+        rows.append({k: row[k] for k in rows[0]})
+    return rows
+
+
+def _cost_section(cost_rows):
+    """summary.md's cost: per task and algorithm the cost of a run, and the report's total."""
+    lines = ["## Cost", "",
+             "Per run: wall hours and CPU core-hours (getrusage over every process that ran it; costs.csv has "
+             "each run), mean ± std over the runs whose manifests record it (runs made before the field show "
+             "unknown).", "",
+             "| suite | task | algo | runs | wall hours per run | CPU core-hours per run | peak RSS (MiB) |",
+             "|---|---|---|---|---|---|---|"]
+    cell = lambda r, name, digits: "unknown" if r[name] == "" else (  # noqa: E731
+        _fmt(r[name], digits) + ("" if r[f"{name}_std"] == "" else f" ± {_fmt(r[f'{name}_std'], digits)}")
+        + ("" if r[f"{name}_runs"] == r["runs"] else f" ({r[f'{name}_runs']} of {r['runs']})"))
+    for r in (r for r in cost_rows if r["kind"] == "cell"):
+        lines.append(f"| {r['suite']} | {r['task']} | {r['algo']} | {r['runs']} | {cell(r, 'wall_hours', 2)} | "
+                     f"{cell(r, 'cpu_core_hours', 2)} | {cell(r, 'peak_rss_mib', 0)} |")
+    known = [r["cpu_core_hours"] for r in cost_rows if r["kind"] == "run" and r["cpu_core_hours"] != ""]
+    runs = sum(1 for r in cost_rows if r["kind"] == "run")
+    lines += ["", f"Total: {_fmt(sum(known), 2)} CPU core-hours over the {len(known)} of {runs} runs that record it.",
+              ""]
+    return lines
 
 
 def _write_csv(path, rows):
@@ -481,7 +536,7 @@ def _save(fig, out, stem):
     return paths
 
 
-def _summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out, notes):
+def _summary(runs, per_task, across, common, improvement, published, at_steps, reps, seed, out, notes, cost_rows):
     lines = ["# Benchmark report", ""]
     lines += [f"Note: {note}" for note in notes] + ([""] if notes else [])
     lines.append(
@@ -544,6 +599,7 @@ def _summary(runs, per_task, across, common, improvement, published, at_steps, r
                      for st, v in sorted(steps.items())]
             lines.append(f"- {task} / {algo}: seeds {seeds}; " + ", ".join(marks))
         lines.append("")
+    lines += _cost_section(cost_rows)
     path = os.path.join(out, "summary.md")
     with open(path, "w") as f:
         f.write("\n".join(lines))

@@ -21,6 +21,27 @@ const SOURCE_PATH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/tdm
 /// What report.py takes per evaluation: suite, task, algo, seed, env step, score, normalised.
 type Record = (String, String, String, u64, u64, f64, Option<f64>);
 
+/// What one run cost, as its manifest records it (None: not recorded, as in manifests from
+/// before the field, or of a run not finished).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunCost {
+    pub wall_s: Option<f64>,
+    pub cpu_s: Option<f64>,
+    pub peak_rss_mib: Option<f64>,
+}
+
+impl RunCost {
+    fn of(manifest: &Manifest) -> Self {
+        let cost = manifest.sections.get("cost");
+        let field = |name: &str| cost.and_then(|c| c[name].as_f64());
+        RunCost {
+            wall_s: field("wall_s").or(manifest.wall_s),
+            cpu_s: field("cpu_s"),
+            peak_rss_mib: field("peak_rss_mib"),
+        }
+    }
+}
+
 /// One evaluation of one run: its score (the mean return over the evaluation episodes, or
 /// the success rate on Meta-World) and the score normalised for aggregates across tasks
 /// (DMControl: / 1000; Meta-World: the success rate; none for Gymnasium tasks).
@@ -43,6 +64,8 @@ pub struct Runs {
     pub protocols: BTreeMap<(String, String), published::Protocol>,
     /// Each run's budget in env steps, where its manifest records one.
     pub budgets: BTreeMap<RunKey, u64>,
+    /// What each run cost, where its manifest records it.
+    pub costs: BTreeMap<RunKey, RunCost>,
 }
 
 /// Why a run whose eval.csv holds no evaluation is left out.
@@ -83,6 +106,7 @@ pub fn collect(dir: &Path) -> Result<Runs> {
             }
             if let Some(manifest) = &manifest {
                 runs.budgets.insert(key.clone(), manifest.identity.env_steps);
+                runs.costs.insert(key.clone(), RunCost::of(manifest));
             }
             if let Some(other) = seen.insert(key.clone(), path.clone()) {
                 let run = format!("{} / {} / {} seed {}", key.suite, key.task, key.algo, key.seed);
@@ -235,7 +259,7 @@ pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Written> {
     if opts.out.exists() && !opts.out.is_dir() {
         return Err(SuiteError::NotADirectory { path: opts.out.clone(), what: "the report's --out" });
     }
-    let Runs { scores: runs, left_out, protocols, budgets } = collect(runs_dir)?;
+    let Runs { scores: runs, left_out, protocols, budgets, costs } = collect(runs_dir)?;
     let evaluated: std::collections::BTreeSet<u64> = runs.values().flatten().map(|s| s.env_step).collect();
     if let Some(step) = opts.at_steps.iter().find(|s| !evaluated.contains(s)) {
         return Err(SuiteError::NoSuchStep {
@@ -292,11 +316,17 @@ pub fn report(runs_dir: &Path, opts: &ReportOptions) -> Result<Written> {
             list.call_method1("append", (entry,)).map_err(read)?;
         }
         let out = opts.out.to_string_lossy().to_string();
+        // (suite, task, algo, seed, wall s, CPU s, peak RSS MiB) of every run, None where unknown.
+        let costs: Vec<_> = runs
+            .keys()
+            .map(|k| {
+                let c = costs.get(k).copied().unwrap_or_default();
+                (k.suite.clone(), k.task.clone(), k.algo.clone(), k.seed, c.wall_s, c.cpu_s, c.peak_rss_mib)
+            })
+            .collect();
+        let at = opts.at_steps.clone();
         module
-            .call_method1(
-                "build",
-                (records, out, opts.reps, opts.seed, opts.at_steps.clone(), published, notes.clone()),
-            )
+            .call_method1("build", (records, out, opts.reps, opts.seed, at, published, notes.clone(), costs))
             .and_then(|written| written.extract())
             .map_err(py_err(py, "building the report"))
     })?;
