@@ -173,6 +173,11 @@ fn sigterm_stops_the_grid_and_its_cells_and_a_rerun_completes() {
     let out = grid.wait_with_output().unwrap();
     assert!(!out.status.success(), "an interrupted grid exits non-zero");
     assert!(text(&out).contains("rerun the same command to resume"), "{}", text(&out));
+    // status says how fast each stopped cell went and what the grid has left at those rates.
+    let status = text(&run(&["status"], &suite));
+    let seed_1 = status.lines().find(|l| l.contains(" 1  partial ")).unwrap_or_default();
+    assert!(seed_1.contains(" env steps/s so far, about ") && seed_1.contains(" h left at that rate"), "{status}");
+    assert!(status.contains("left: about ") && status.contains(" CPU core-hours for the unfinished cells"), "{status}");
     // Its cells were stopped with it: nothing holds their locks, and a rerun completes them.
     let again = run(&["grid", "--jobs", "2"], &suite);
     assert!(again.status.success(), "{}", text(&again));

@@ -3,11 +3,13 @@
 //! state of its array task where the suite was submitted, and the log tail of each task
 //! that failed.
 
+use std::collections::BTreeMap;
+
 use crate::Result;
 use crate::grid::cell::CellState;
 use crate::grid::slurm::{self, TaskState};
-use crate::grid::suite_file::Suite;
-use crate::run;
+use crate::grid::suite_file::{Cell, Suite};
+use crate::run::{self, Manifest};
 
 /// Lines of a failed task's log shown under the table.
 const LOG_TAIL: usize = 5;
@@ -30,6 +32,14 @@ pub fn status(suite: &Suite) -> Result<String> {
         "last"
     );
     let mut failed_tasks = Vec::new();
+    // (task, algo) -> env steps per second measured by a cell of it; core-hours left, cells without a rate.
+    let mut rates: BTreeMap<(String, String), f64> = BTreeMap::new();
+    let (mut core_hours_left, mut unmeasured) = (0.0, Vec::new());
+    for cell in &cells {
+        if let Some(rate) = pace(cell) {
+            rates.entry((cell.task.to_string(), cell.algo.name())).or_insert(rate);
+        }
+    }
     for cell in &cells {
         let state = CellState::in_suite(cell, suite)?;
         let (steps, last) = match &state {
@@ -55,11 +65,23 @@ pub fn status(suite: &Suite) -> Result<String> {
                     }
                     _ => "the start".to_string(),
                 };
-                (*env_step, format!("resumes from {from}"))
+                let mut last = format!("resumes from {from}");
+                if let Some(rate) = pace(cell) {
+                    let hours = suite.env_steps.saturating_sub(*env_step) as f64 / rate / 3600.0;
+                    last += &format!("; {rate:.0} env steps/s so far, about {hours:.1} h left at that rate");
+                }
+                (*env_step, last)
             }
             CellState::Failed { error } => (run::latest_env_step(&cell.dir).unwrap_or(0), error.clone()),
             CellState::Pending => (0, String::new()),
         };
+        if matches!(state, CellState::Partial { .. } | CellState::Pending) {
+            let left = suite.env_steps.saturating_sub(steps) as f64;
+            match rates.get(&(cell.task.to_string(), cell.algo.name())) {
+                Some(rate) => core_hours_left += left / rate / 3600.0 * cell_threads(cell) as f64,
+                None => unmeasured.push(cell.index),
+            }
+        }
         let task = submitted.tasks.get(&cell.index);
         let slurm = match task {
             Some(task) => format!("{:<28} ", describe(task)),
@@ -95,10 +117,34 @@ pub fn status(suite: &Suite) -> Result<String> {
             Err(e) => text += &format!("no log at {} ({e})\n", task.log.display()),
         }
     }
+    if core_hours_left > 0.0 || !unmeasured.is_empty() {
+        text += &format!(
+            "\nleft: about {core_hours_left:.1} CPU core-hours for the unfinished cells at the rates their runs \
+             measured (a pending cell at its task and algorithm's){}\n",
+            if unmeasured.is_empty() {
+                String::new()
+            } else {
+                format!("; no rate measured yet for cells {unmeasured:?}")
+            }
+        );
+    }
     for note in &submitted.notes {
         text += &format!("\nnote: {note}\n");
     }
     Ok(text)
+}
+
+/// The env steps per second of wall time a cell's run has gone at so far (its last train.csv
+/// row), if it has begun.
+fn pace(cell: &Cell) -> Option<f64> {
+    run::latest_pace(&cell.dir)
+        .filter(|&(steps, wall)| steps > 0 && wall > 0.0)
+        .map(|(steps, wall)| steps as f64 / wall)
+}
+
+/// The threads a cell's run has (its manifest's; 1 for a run not begun, the grid's default).
+fn cell_threads(cell: &Cell) -> usize {
+    Manifest::resumed_threads(&cell.dir).ok().flatten().unwrap_or(1)
 }
 
 /// "7_3 RUNNING", "7_4 PENDING (BeginTime)", "7_5 FAILED exit 1".

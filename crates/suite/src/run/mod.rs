@@ -129,6 +129,12 @@ pub fn latest_env_step(dir: &Path) -> Option<u64> {
     train.max(eval)
 }
 
+/// How fast the run in `dir` has gone: (env step, wall seconds) of its last train.csv row,
+/// the wall time over every process that ran it. Cheap enough to poll, as [`latest_env_step`].
+pub fn latest_pace(dir: &Path) -> Option<(u64, f64)> {
+    last_row::<TrainRow>(&dir.join(TRAIN_CSV)).map(|r| (r.env_step, r.wall_s))
+}
+
 /// The last row of a CSV file, read from its header and last line (a file whose last row
 /// spans lines, through a quoted newline, is read whole).
 fn last_row<R: Row>(path: &Path) -> Option<R> {
