@@ -220,7 +220,17 @@ fn a_run_killed_between_evaluations_resumes_from_the_checkpoint_there() {
         csv_rows(&killed.join("train.csv")) > train_rows,
         "the checkpoint holds rows written before it (and a header)"
     );
-    assert!(quietly(train(&killed, env_steps, eval_every, episodes, &often)).success());
+    // The manifest of a run in progress says what it has cost so far.
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(killed.join("manifest.json")).unwrap()).unwrap();
+    assert!(manifest["cost"]["cpu_s"].as_f64().unwrap() > 0.0, "{}", manifest["cost"]);
+    let resumed = train(&killed, env_steps, eval_every, episodes, &often).output().unwrap();
+    assert!(resumed.status.success());
+    let said = String::from_utf8_lossy(&resumed.stderr);
+    assert!(
+        said.contains("resuming from its checkpoint at env step ") && said.contains("(1 evaluation(s) done)"),
+        "{said}"
+    );
     assert_same_rows(&whole, &killed);
 }
 

@@ -71,6 +71,12 @@ fn train_holding_lock(args: &TrainArgs) -> Result<f64> {
         checkpoints.restore(files, |dir| algo.load(dir, saved))?;
         algo.reseed(protocol::rng_seed(args.seed, saved.evals_done))?;
         progress = *saved;
+        eprintln!(
+            "{}: resuming from its checkpoint at env step {} ({} evaluation(s) done)",
+            args.out.display(),
+            saved.agent_step * repeat,
+            saved.evals_done
+        );
         if let Some(old) = &old {
             manifest.resumes(old, saved.agent_step * repeat);
         }
@@ -115,6 +121,8 @@ fn train_holding_lock(args: &TrainArgs) -> Result<f64> {
                 break mean;
             }
             save_checkpoint(algo.as_mut(), &checkpoints, &mut progress, &mut run, repeat)?;
+            run.record_cost(&mut manifest); // what it has cost so far, for status and report
+            manifest.write(&args.out)?;
             last_checkpoint = Instant::now();
             algo.reseed(protocol::rng_seed(args.seed, progress.evals_done))?;
         }
@@ -123,6 +131,8 @@ fn train_holding_lock(args: &TrainArgs) -> Result<f64> {
         let until = timing.train_until(next, repeat);
         if algo.train_until(until, &mut progress, &mut run, &checkpoint_due)? == Stopped::ForCheckpoint {
             save_checkpoint(algo.as_mut(), &checkpoints, &mut progress, &mut run, repeat)?;
+            run.record_cost(&mut manifest); // what it has cost so far, for status and report
+            manifest.write(&args.out)?;
             last_checkpoint = Instant::now();
         }
         bar.set_position(progress.agent_step * repeat);

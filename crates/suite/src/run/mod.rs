@@ -196,6 +196,12 @@ impl RunDir {
         CostSoFar::now(self.cost_before)
     }
 
+    /// Put what the run has cost so far into `manifest` (its `cost`), to be written.
+    pub fn record_cost(&self, manifest: &mut Manifest) {
+        let cost = cost::to_json(self.cost(), self.wall_s(), manifest.threads, &manifest.device);
+        manifest.sections.insert("cost".into(), cost);
+    }
+
     /// Data rows of (eval.csv, train.csv), on disk: a checkpoint counts them.
     pub fn synced_rows(&mut self) -> Result<(usize, usize)> {
         self.eval.sync()?;
@@ -227,8 +233,7 @@ impl RunDir {
         manifest.finished_unix_s = Some(unix_seconds());
         manifest.wall_s = Some(self.wall_s());
         manifest.sections.insert("wall_breakdown_s".into(), wall.to_json(self.wall_s()));
-        let cost = cost::to_json(self.cost(), self.wall_s(), manifest.threads, &manifest.device);
-        manifest.sections.insert("cost".into(), cost);
+        self.record_cost(manifest);
         manifest.write(&self.path)?;
         write_atomic(&self.path.join(DONE), b"")
     }
