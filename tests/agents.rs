@@ -79,6 +79,7 @@ fn a_python_agent_learns_on_the_suites_loop_and_rows() {
     assert_eq!(manifest["config"]["sigma"], 0.5, "a TOML-typed value: {}", manifest["config"]);
     assert_eq!(manifest["agent"]["agent"], LEARNER);
     assert_eq!(manifest["agent"]["module_sha256"].as_str().unwrap().len(), 64);
+    assert_eq!(manifest["agent"]["module_file"], "examples/agents/random_search.py", "relative, no absolute path");
     assert!(manifest["agent"]["packages"]["numpy"].is_string(), "{}", manifest["agent"]);
 }
 

@@ -13,6 +13,7 @@ import hashlib
 import importlib
 import inspect
 import math
+import os
 import sys
 from importlib.metadata import PackageNotFoundError, version
 
@@ -90,7 +91,21 @@ def describe(module, name):
             packages[package] = version(package)
         except PackageNotFoundError:
             pass
-    return {"agent": f"py:{module}:{name}", "module_file": path, "module_sha256": digest, "packages": packages}
+    return {"agent": f"py:{module}:{name}", "module_file": _shown_path(path), "module_sha256": digest,
+            "packages": packages}
+
+
+def _shown_path(path):
+    """The module's file as the manifest records it: relative to the working directory where it
+    lies below it (examples/agents/random_search.py from a clone's root), else relative to the
+    sys.path entry it was imported from; no machine's absolute paths."""
+    if path is None:
+        return None
+    path = os.path.abspath(path)
+    for root in [os.getcwd()] + [os.path.abspath(p) for p in sys.path if p]:
+        if path.startswith(root + os.sep):
+            return os.path.relpath(path, root)
+    return os.path.basename(path)
 
 
 def space(description):
