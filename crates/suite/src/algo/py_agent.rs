@@ -80,9 +80,14 @@ fn describe(args: &TrainArgs) -> Result<Value> {
 /// The run's config: the agent's, its action repeat and its module's hash (so that a changed
 /// agent is another run, and a grid's cell of it stale). Imports the module: a failure says why.
 pub fn config(args: &TrainArgs) -> Result<Map<String, Value>> {
+    config_of(args, &describe(args)?)
+}
+
+/// [`config`] with the agent's record (`describe`) already made.
+fn config_of(args: &TrainArgs, described: &Value) -> Result<Map<String, Value>> {
     let (repeat, mut config) = split_overrides(args)?;
     config.insert("action_repeat".into(), json!(repeat.to_string()));
-    config.insert("module_sha256".into(), describe(args)?["module_sha256"].clone());
+    config.insert("module_sha256".into(), described["module_sha256"].clone());
     Ok(config)
 }
 
@@ -128,9 +133,10 @@ impl PyAgent {
                 .map(Bound::unbind)
                 .map_err(py_err(py, &format!("building {name}")))
         })?;
+        let described = describe(args)?;
         Ok(PyAgent {
-            config: config(args)?,
-            described: describe(args)?,
+            config: config_of(args, &described)?,
+            described,
             name,
             repeat,
             seed: args.seed,
